@@ -1,0 +1,219 @@
+"""What every calibration model shares: the result type, the extrapolation policy,
+the :class:`CalibrationModel` interface, the Newton solver settings and helpers.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .. import kernels
+from ..domain import Domain, rectangle_boundary
+from ..errors import OutOfDomainError, ParameterError
+from ..lattice import Lattice
+from ..poly import Poly2D, Window, as_points
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+#: Newton tolerance of the exact inverse, device units (SPEC 4.4).
+NEWTON_TOL = 1e-9
+NEWTON_MAXIT = 30
+#: Fixed-point iteration of the combined forward: step below this (mm) ends it.
+FIXED_POINT_TOL = 1e-13
+FIXED_POINT_MAXIT = 100
+#: Points within this fraction of a plate step outside the outline still count as
+#: inside: the outline is only known to the measurement noise (a noise-free reading
+#: of a point on the plate's edge falls outside the measured outline half the time),
+#: and extrapolating 1 % of a cell is harmless.
+DOMAIN_TOLERANCE_STEPS = 0.01
+#: Local-coordinate tolerance for "inside a cell" in the grid search.
+CELL_TOL = 1e-9
+MAX_ERROR_INDICES = 10
+
+
+@dataclass(frozen=True)
+class TransformResult:
+    """Transformed points with per-point flags.
+
+    ``points`` (N, 2); ``out_of_domain`` (N,) True outside the calibrated region;
+    ``not_converged`` (N,) True where an iterative solution failed or is not unique
+    (those rows are NaN: never silently returned).
+    """
+
+    points: FloatArray
+    out_of_domain: BoolArray
+    not_converged: BoolArray
+
+
+def apply_policy(result: TransformResult, policy: str) -> TransformResult:
+    """Apply an extrapolation policy: ``flag`` keeps values, ``nan`` blanks, ``error`` raises."""
+    if policy == "flag":
+        return result
+    if policy == "nan":
+        result.points[result.out_of_domain] = np.nan
+        return result
+    if policy == "error":
+        bad = np.flatnonzero(result.out_of_domain)
+        if bad.size:
+            raise OutOfDomainError(
+                int(bad.size), bad[:MAX_ERROR_INDICES].tolist(), int(result.points.shape[0])
+            )
+        return result
+    raise ParameterError(
+        f"extrapolation must be one of 'flag', 'nan', 'error', got {policy!r}", "extrapolation"
+    )
+
+
+def _finish(points: FloatArray, ood: BoolArray, bad: BoolArray, policy: str) -> TransformResult:
+    if bad.any():
+        points[bad] = np.nan
+    return apply_policy(TransformResult(points, ood, bad), policy)
+
+
+def freeze(*arrays: NDArray[Any]) -> None:
+    for a in arrays:
+        a.setflags(write=False)
+
+
+class CalibrationModel(ABC):
+    """Interface of every calibration method."""
+
+    method: ClassVar[str]
+    lattice: Lattice
+    inverse_mode: str
+
+    @abstractmethod
+    def _forward(self, pts: FloatArray) -> TransformResult: ...
+
+    @abstractmethod
+    def _inverse_fit(self, pts: FloatArray) -> TransformResult: ...
+
+    @abstractmethod
+    def _inverse_exact(self, pts: FloatArray) -> TransformResult: ...
+
+    @abstractmethod
+    def to_dict(self) -> dict[str, Any]: ...
+
+    def forward(self, points: object, extrapolation: str = "flag") -> TransformResult:
+        """(N, 2) device coordinates → (N, 2) plate mm, with domain and convergence flags."""
+        pts = as_points(points)
+        res = self._forward(pts)
+        return _finish(res.points, res.out_of_domain, res.not_converged, extrapolation)
+
+    def inverse(
+        self, points: object, extrapolation: str = "flag", exact: bool | None = None
+    ) -> TransformResult:
+        """(N, 2) plate mm → (N, 2) device coordinates.
+
+        ``exact`` (default: the model's inverse mode) solves forward(u) = x by Newton
+        instead of using the separately fitted inverse.
+        """
+        pts = as_points(points)
+        use_exact = (self.inverse_mode == "exact") if exact is None else exact
+        res = self._inverse_exact(pts) if use_exact else self._inverse_fit(pts)
+        return _finish(res.points, res.out_of_domain, res.not_converged, extrapolation)
+
+    def forward_point(self, u: float, v: float) -> tuple[float, float, bool]:
+        """One point, the low-latency path: (x, y, in_domain)."""
+        res = self.forward(np.array([[u, v]]))
+        return float(res.points[0, 0]), float(res.points[0, 1]), not bool(res.out_of_domain[0])
+
+    def inverse_point(self, x: float, y: float) -> tuple[float, float, bool]:
+        res = self.inverse(np.array([[x, y]]))
+        return float(res.points[0, 0]), float(res.points[0, 1]), not bool(res.out_of_domain[0])
+
+    def domain(self, direction: str = "forward") -> Domain:
+        """The calibrated region as a polygon in ``direction``'s input coordinates.
+
+        Inverse: the plate rectangle (mm). Forward: the plate's outline as the device
+        sees it (device units) — the preimage of the rectangle, sampled 8 times per
+        plate step (the grid model overrides this with its exact table outline).
+        """
+        lat = self.lattice
+        rect = rectangle_boundary(lat.rect, 8 * (lat.cols - 1), 8 * (lat.rows - 1))
+        if direction == "inverse":
+            return Domain("inverse", rectangle_boundary(lat.rect, 1, 1))
+        if direction != "forward":
+            raise ParameterError(f"direction must be 'forward' or 'inverse', got {direction!r}")
+        return Domain("forward", self.inverse(rect, exact=True).points)
+
+    def in_domain(self, points: object, direction: str = "forward") -> BoolArray:
+        """(N,) True where points lie in the calibrated region (the transforms' own test)."""
+        res = self.forward(points) if direction == "forward" else self.inverse(points)
+        return ~res.out_of_domain
+
+    @property
+    def domain_tolerance(self) -> float:
+        """mm beyond the plate rectangle still inside the domain."""
+        return DOMAIN_TOLERANCE_STEPS * min(self.lattice.step_x, self.lattice.step_y)
+
+    def _inverse_domain(self, pts: FloatArray) -> BoolArray:
+        ood = np.empty(pts.shape[0], dtype=np.bool_)
+        kernels.run("rect_ood", 0, pts.shape[0], pts, self.lattice.rect, self.domain_tolerance, ood)
+        return ood
+
+    @property
+    def conditioning(self) -> dict[str, Any]:
+        return {}
+
+
+def newton_poly(
+    forward: Poly2D, targets: FloatArray, start: FloatArray, orient: float
+) -> tuple[FloatArray, BoolArray]:
+    out = np.empty_like(targets)
+    bad = np.empty(targets.shape[0], dtype=np.bool_)
+    kernels.run(
+        "poly_newton",
+        forward.degree,
+        targets.shape[0],
+        targets,
+        np.ascontiguousarray(start),
+        forward._kwin,
+        forward._kc,
+        forward._kcs,
+        forward._kct,
+        orient,
+        newton_tolerance(forward.window),
+        NEWTON_MAXIT,
+        out,
+        bad,
+    )
+    return out, bad
+
+
+def newton_tolerance(window: Window) -> float:
+    """NEWTON_TOL device units, or 8 ulps of the largest device coordinate if coarser.
+
+    A device reporting nanometres over 200 mm (2·10⁸ units) resolves only ~3·10⁻⁸ of
+    its unit in float64: 1e−9 could never be met and every point would be flagged.
+    """
+    largest = max(abs(c) + h for c, h in zip(window.center, window.half_range, strict=True))
+    return max(NEWTON_TOL, 8.0 * np.finfo(np.float64).eps * largest)
+
+
+def orientation(poly: Poly2D) -> float:
+    """Sign of the forward Jacobian determinant at the window centre (+1 or −1)."""
+    det = np.linalg.det(poly.jacobian(np.array([poly.window.center]))[0])
+    return 1.0 if det > 0 else -1.0
+
+
+def outline_margin(
+    lattice: Lattice, valid: BoolArray, ideal: FloatArray, fitted: FloatArray
+) -> float:
+    """Largest distance outside the plate rectangle of a fitted outline node, mm."""
+    rows, cols = np.nonzero(valid)
+    on_edge = (rows == 0) | (rows == lattice.rows - 1) | (cols == 0) | (cols == lattice.cols - 1)
+    if not on_edge.any():
+        return 0.0
+    r = lattice.rect
+    f = fitted[on_edge]
+    over = np.maximum.reduce(
+        [r[0] - f[:, 0], f[:, 0] - r[1], r[2] - f[:, 1], f[:, 1] - r[3], np.zeros(f.shape[0])]
+    )
+    return float(over.max()) * (1.0 + 1e-9)
