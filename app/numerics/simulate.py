@@ -16,7 +16,15 @@ position ξ = xy / R (R = ``field_radius_mm``, the plate's corner for the preset
   partly can (periodic screw errors, deflection-electronics ripple, film-flatness waves);
 - Gaussian bumps: ``amplitude · exp(−|xy − c|² / (2σ²))`` µm (a local deformation).
 
-Δ(0) = 0 apart from the ripples and bumps. For the default parameters the derivative of Δ is
+A camera-lens device (:meth:`SimulatedDevice.camera_lens`, a :class:`Lens`) adds the lens's
+own displacement ``Δ_lens = c + R·ξ_d(ξ) − xy``, ξ = (xy − c)/R, with c the distortion centre
+(decentred from the plate centre) and R the lens's normalisation radius: the full Brown–Conrady
+model (OpenCV's k1, k2, k3 in r², tangential p1, p2) or one of lensfun's radial models (poly3,
+poly5, ptlens, written in r). The device reading is then the affine image (pixels) of the
+distorted plate position. :func:`camera_plate` spans a lens's frame (36 × 24 mm by default)
+with a plate of rows × cols nodes, and :data:`LENS_PRESETS` names realistic lenses.
+
+Δ(0) = 0 apart from the ripples, bumps and lens. For the default parameters the derivative of Δ is
 below 1e−2 everywhere on the plate, so xy ↦ xy + Δ(xy) is injective there (a contraction
 perturbation of the identity on a convex set) and the device map does not fold.
 
@@ -126,6 +134,210 @@ class Bump:
         _check_positive("Bump.sigma_mm", self.sigma_mm)
 
 
+#: Lens models: Brown–Conrady (OpenCV) and lensfun's radial models.
+LENS_MODELS = ("brown", "poly3", "poly5", "ptlens")
+_LENS_N_COEFFS = {"brown": 3, "poly3": 1, "poly5": 2, "ptlens": 3}
+
+#: The frame a camera plate spans by default: a 36 × 24 mm (full-frame) sensor, mm.
+FRAME_MM = (36.0, 24.0)
+
+
+@dataclass(frozen=True)
+class Lens:
+    """Distortion of a camera lens, in normalised coordinates ξ = (xy − c)/R on the plate.
+
+    The distorted position is ``c + R·ξ_d`` with, for r = |ξ|, ξ = (ξ, η):
+
+    - ``brown`` (OpenCV, coefficients k1, k2, k3):
+      ``ξ_d = ξ·(1 + k1 r² + k2 r⁴ + k3 r⁶) + t(ξ)``;
+    - ``poly3`` (lensfun, k1): ``r_d = r·(1 − k1 + k1 r²)``;
+    - ``poly5`` (lensfun, k1, k2): ``r_d = r·(1 + k1 r² + k2 r⁴)``;
+    - ``ptlens`` (lensfun, a, b, c): ``r_d = r·(a r³ + b r² + c r + 1 − a − b − c)``;
+
+    the lensfun models map ξ along its ray (``ξ_d = ξ·r_d/r``), and the tangential term
+    t(ξ) = (2 p1 ξη + p2 (r² + 2ξ²), p1 (r² + 2η²) + 2 p2 ξη) is added for any model (lensfun
+    itself has none; leave ``tangential`` at zero for a pure lensfun lens).
+
+    Parameters
+    ----------
+    model
+        One of :data:`LENS_MODELS`.
+    coefficients
+        The model's coefficients in the order above (3, 1, 2 or 3 numbers).
+    radius_mm
+        Normalisation radius R, mm: OpenCV-like use the half-diagonal of the frame, lensfun
+        (Hugin convention) half its shorter side, so r = 1 there.
+    tangential
+        (p1, p2), dimensionless (in units of R).
+    center_mm
+        Distortion centre c on the plate, mm (the plate centre is (0, 0)).
+    """
+
+    model: str
+    coefficients: tuple[float, ...]
+    radius_mm: float
+    tangential: tuple[float, float] = (0.0, 0.0)
+    center_mm: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if self.model not in LENS_MODELS:
+            raise ParameterError(
+                f"Lens.model must be one of {', '.join(LENS_MODELS)}, got {self.model!r}",
+                "model",
+            )
+        n = _LENS_N_COEFFS[self.model]
+        coeffs = self.coefficients
+        if not isinstance(coeffs, tuple | list) or len(coeffs) != n:
+            raise ParameterError(
+                f"Lens.coefficients of a {self.model} lens must be {n} numbers, got {coeffs!r}",
+                "coefficients",
+            )
+        for c in coeffs:
+            _check_finite("Lens.coefficients", c)
+        object.__setattr__(self, "coefficients", tuple(float(c) for c in coeffs))
+        _check_positive("Lens.radius_mm", self.radius_mm)
+        _check_pair("Lens.tangential", self.tangential)
+        _check_pair("Lens.center_mm", self.center_mm)
+        object.__setattr__(self, "tangential", _pair(self.tangential))
+        object.__setattr__(self, "center_mm", _pair(self.center_mm))
+
+    def radial_factor(self, r: ArrayLike) -> FloatArray:
+        """r_d / r as a function of the normalised radius r (the model's own formula)."""
+        r = np.asarray(r, dtype=np.float64)
+        s = r * r
+        k = self.coefficients
+        if self.model == "brown":
+            return 1.0 + s * (k[0] + s * (k[1] + s * k[2]))
+        if self.model == "poly3":
+            return 1.0 - k[0] + k[0] * s
+        if self.model == "poly5":
+            return 1.0 + s * (k[0] + s * k[1])
+        a, b, c = k
+        return 1.0 - a - b - c + r * (c + r * (b + r * a))
+
+    def _radial_factor_derivative(self, r: FloatArray) -> tuple[FloatArray, float]:
+        """(h, c) with d(r_d/r)/dr / r = h + c/r (c ≠ 0 only for ptlens's r-term)."""
+        s = r * r
+        k = self.coefficients
+        if self.model == "brown":
+            return 2.0 * k[0] + s * (4.0 * k[1] + 6.0 * k[2] * s), 0.0
+        if self.model == "poly3":
+            return np.full_like(r, 2.0 * k[0]), 0.0
+        if self.model == "poly5":
+            return 2.0 * k[0] + 4.0 * k[1] * s, 0.0
+        a, b, c = k
+        return 2.0 * b + 3.0 * a * r, c
+
+    def distort_normalised(self, xi: ArrayLike) -> FloatArray:
+        """(..., 2) ξ ↦ ξ_d in normalised coordinates."""
+        q = _as_points(xi)
+        x, y = q[..., 0], q[..., 1]
+        s = x * x + y * y
+        g = self.radial_factor(np.sqrt(s))
+        p1, p2 = self.tangential
+        xd = x * g + 2.0 * p1 * x * y + p2 * (s + 2.0 * x * x)
+        yd = y * g + p1 * (s + 2.0 * y * y) + 2.0 * p2 * x * y
+        return np.stack([xd, yd], axis=-1)
+
+    def displacement(self, xy: ArrayLike) -> FloatArray:
+        """(..., 2) the lens's displacement on the plate, ``c + R·ξ_d − xy``, mm."""
+        p = _as_points(xy)
+        c = np.asarray(self.center_mm)
+        R = float(self.radius_mm)
+        xi = (p - c) / R
+        return R * (self.distort_normalised(xi) - xi)
+
+    def displacement_jacobian(self, xy: ArrayLike) -> FloatArray:
+        """(..., 2, 2) ∂Δ_lens/∂xy = ∂ξ_d/∂ξ − I, dimensionless."""
+        p = _as_points(xy)
+        q = (p - np.asarray(self.center_mm)) / float(self.radius_mm)
+        x, y = q[..., 0], q[..., 1]
+        r = np.hypot(x, y)
+        g = self.radial_factor(r)
+        h, c = self._radial_factor_derivative(r)
+        # ∂(ξ g(r))/∂ξ = g I + (g'(r)/r) ξξᵀ, and g'(r)/r = h + c/r; ξξᵀ/r → 0 at r = 0.
+        inv_r = np.divide(1.0, r, out=np.zeros_like(r), where=r > 0)
+        w = h + c * inv_r
+        p1, p2 = self.tangential
+        j00 = g + w * x * x + 2 * p1 * y + 6 * p2 * x - 1.0
+        j01 = w * x * y + 2 * p1 * x + 2 * p2 * y
+        j10 = w * x * y + 2 * p1 * x + 2 * p2 * y
+        j11 = g + w * y * y + 6 * p1 * y + 2 * p2 * x - 1.0
+        return np.stack([np.stack([j00, j01], -1), np.stack([j10, j11], -1)], -2)
+
+    def corner_distortion(self, frame_mm: tuple[float, float] = FRAME_MM) -> float:
+        """Radial distortion at the frame's corner relative to the paraxial scale,
+        ``r_d / (r · g(0)) − 1`` for a centred lens (< 0 barrel, > 0 pincushion)."""
+        r = math.hypot(frame_mm[0] / 2, frame_mm[1] / 2) / float(self.radius_mm)
+        return float(self.radial_factor(r) / self.radial_factor(0.0) - 1.0)
+
+
+def _half_diagonal(frame_mm: tuple[float, float]) -> float:
+    return math.hypot(frame_mm[0] / 2, frame_mm[1] / 2)
+
+
+def _half_short_side(frame_mm: tuple[float, float]) -> float:
+    return min(frame_mm) / 2
+
+
+def lens_preset(name: str, frame_mm: tuple[float, float] = FRAME_MM) -> Lens:
+    """A named lens of :data:`LENS_PRESETS` for a frame of ``frame_mm`` (width, height).
+
+    Brown lenses are normalised by the frame's half-diagonal (r = 1 at the corner), lensfun
+    lenses by half the shorter side (r ≈ 1.80 at the corner of a 3:2 frame). Distortion
+    centres are decentred by 0.5–2.5 % of the frame. Radial distortion at the corner
+    (:meth:`Lens.corner_distortion`) is 0.5–3 %, barrel and pincushion, except ``brown-wide``
+    (a strong wide-angle, −6.8 %).
+    """
+    w, h = frame_mm
+    diag, short = _half_diagonal(frame_mm), _half_short_side(frame_mm)
+    presets: dict[str, Lens] = {
+        # A standard zoom at its short end: barrel −2.0 %, decentred by 1.7 % of the frame.
+        "brown-barrel": Lens(
+            "brown", (-0.025, 0.006, -0.001), diag, (2e-4, -1.5e-4), (0.017 * w, -0.017 * h)
+        ),
+        # A telephoto: pincushion +1.0 %.
+        "brown-pincushion": Lens(
+            "brown", (0.008, 0.002, 0.0), diag, (-1e-4, 2e-4), (-0.01 * w, 0.015 * h)
+        ),
+        # A good prime: barrel −0.5 %, small decentring.
+        "brown-mild": Lens("brown", (-0.006, 0.001, 0.0), diag, (5e-5, 5e-5), (0.005 * w, 0.0)),
+        # A strong wide-angle: barrel −6.8 %, the centre 2.5 % off.
+        "brown-wide": Lens(
+            "brown", (-0.08, 0.014, -0.002), diag, (4e-4, -3e-4), (0.025 * w, 0.02 * h)
+        ),
+        # lensfun poly3, barrel −2.6 %.
+        "poly3-barrel": Lens("poly3", (-0.008,), short, center_mm=(-0.012 * w, -0.01 * h)),
+        # lensfun poly5, pincushion +1.5 %.
+        "poly5-pincushion": Lens("poly5", (0.006, -0.0004), short, center_mm=(0.01 * w, 0.0)),
+        # lensfun ptlens, a wavy ("moustache") barrel: +0.15 % at r = 0.3, −1.7 % at the corner.
+        "ptlens-moustache": Lens(
+            "ptlens", (0.004, -0.018, 0.01), short, center_mm=(0.008 * w, 0.012 * h)
+        ),
+    }
+    if name not in presets:
+        raise ParameterError(f"unknown lens preset {name!r}; known: {', '.join(presets)}", "lens")
+    return presets[name]
+
+
+#: Names of the lens presets of :func:`lens_preset`.
+LENS_PRESETS = (
+    "brown-barrel",
+    "brown-pincushion",
+    "brown-mild",
+    "brown-wide",
+    "poly3-barrel",
+    "poly5-pincushion",
+    "ptlens-moustache",
+)
+
+
+def camera_plate(rows: int, cols: int, frame_mm: tuple[float, float] = FRAME_MM) -> Plate:
+    """A plate of rows × cols nodes whose corner nodes are the corners of the frame
+    (cols along the frame's width x, rows along its height y)."""
+    return Plate(rows, cols, frame_mm[0] / (cols - 1), frame_mm[1] / (rows - 1))
+
+
 def _film_scanner_ripples(step: float) -> tuple[Ripple, ...]:
     return (
         Ripple((2.0, 1.5), 2.5 * step, angle_rad=0.3, phase_rad=0.4),
@@ -139,7 +351,8 @@ class SimulatedDevice:
 
     The defaults describe a film scanner reading in 1 µm counts, sized for
     :data:`REFERENCE_PLATE`; the presets (:meth:`film_scanner`, :meth:`measuring_table`,
-    :meth:`camera`, :meth:`with_ripple`) rescale the plate-dependent lengths to a given plate.
+    :meth:`camera`, :meth:`with_ripple`) rescale the plate-dependent lengths to a given plate;
+    :meth:`camera_lens` is a camera in pixels behind a :class:`Lens`.
 
     Parameters
     ----------
@@ -164,6 +377,8 @@ class SimulatedDevice:
         Gaussian (non-polynomial) displacement components.
     field_radius_mm
         Reference radius R of the radial and tangential terms, mm.
+    lens
+        A camera lens whose displacement adds to the others (None: no lens).
     """
 
     scale: float = 1000.0
@@ -178,6 +393,7 @@ class SimulatedDevice:
     ripples: tuple[Ripple, ...] = field(default_factory=lambda: _film_scanner_ripples(_REF_STEP))
     bumps: tuple[Bump, ...] = ()
     field_radius_mm: float = _REF_RADIUS
+    lens: Lens | None = None
 
     def __post_init__(self) -> None:
         _check_positive("scale", self.scale)
@@ -201,6 +417,10 @@ class SimulatedDevice:
         for b in self.bumps:
             if not isinstance(b, Bump):
                 raise ParameterError(f"SimulatedDevice: bumps must be Bump, got {b!r}", "bumps")
+        if self.lens is not None and not isinstance(self.lens, Lens):
+            raise ParameterError(
+                f"SimulatedDevice: lens must be a Lens or None, got {self.lens!r}", "lens"
+            )
 
     # ---------------------------------------------------------------- presets
 
@@ -267,6 +487,52 @@ class SimulatedDevice:
             field_radius_mm=_corner_radius(plate),
         )
 
+    @classmethod
+    def camera_lens(
+        cls,
+        lens: Lens | str = "brown-barrel",
+        plate: Plate | None = None,
+        *,
+        pixel_um: float = 4.0,
+        rotation: float = 3e-3,
+        anisotropy: float = 2e-4,
+        offset_px: tuple[float, float] | None = None,
+    ) -> SimulatedDevice:
+        """A camera reading in pixels through ``lens`` (a :class:`Lens` or a preset name).
+
+        The reading is ``offset + (1000/pixel_um)·A·(xy + Δ_lens(xy))``: the affine part
+        maps the distorted plate position to pixels of ``pixel_um`` µm, with a small rotation
+        and pixel anisotropy; no other distortion. A preset lens is made for the plate's
+        frame (its extent; 36 × 24 mm without a plate). ``offset_px`` defaults to the centre
+        of a sensor covering the frame, plus a few pixels.
+        """
+        _check_positive("pixel_um", pixel_um)
+        if plate is None:
+            frame = FRAME_MM
+        else:
+            x0, x1, y0, y1 = plate.extent
+            frame = (float(x1 - x0), float(y1 - y0))
+        if isinstance(lens, str):
+            lens = lens_preset(lens, frame)
+        scale = 1000.0 / float(pixel_um)
+        if offset_px is None:
+            offset_px = (scale * frame[0] / 2 + 3.4, scale * frame[1] / 2 - 2.1)
+        return cls(
+            scale=scale,
+            offset=offset_px,
+            rotation=rotation,
+            anisotropy=anisotropy,
+            shear=0.0,
+            k1_um=0.0,
+            k2_um=0.0,
+            p1_um=0.0,
+            p2_um=0.0,
+            ripples=(),
+            bumps=(),
+            field_radius_mm=_half_diagonal(frame),
+            lens=lens,
+        )
+
     def replace(self, **changes: Any) -> SimulatedDevice:
         """A copy with some parameters changed."""
         return dataclasses.replace(self, **changes)
@@ -311,7 +577,10 @@ class SimulatedDevice:
             g = self._bump_gauss(b, p)
             dx = dx + b.amplitude_um[0] * g
             dy = dy + b.amplitude_um[1] * g
-        return np.stack([dx, dy], axis=-1) * UM
+        d = np.stack([dx, dy], axis=-1) * UM
+        if self.lens is not None:
+            d = d + self.lens.displacement(p)
+        return d
 
     def distort(self, xy: ArrayLike) -> FloatArray:
         """Map true plate positions to device coordinates.
@@ -353,7 +622,10 @@ class SimulatedDevice:
             d = p - np.asarray(b.center_mm)
             grad = -d / b.sigma_mm**2 * self._bump_gauss(b, p)[..., None]
             J = J + np.asarray(b.amplitude_um)[:, None] * grad[..., None, :]
-        return J * UM
+        J = J * UM
+        if self.lens is not None:
+            J = J + self.lens.displacement_jacobian(p)
+        return J
 
     def distort_jacobian(self, xy: ArrayLike) -> FloatArray:
         """(..., 2, 2) ∂uv/∂xy, device units per mm; [..., a, b] = ∂uv_a/∂xy_b."""
@@ -379,7 +651,8 @@ class SimulatedDevice:
         """
         target = _as_points(uv)
         lin_inv = np.linalg.inv(self.linear)
-        # The affine inverse is within Δ (µm to mm) of the answer: Newton converges in a few steps.
+        # The affine inverse is within Δ (µm to a few % of the field) of the answer: Newton
+        # converges in a few steps.
         xy = (target - np.asarray(self.offset)) @ lin_inv.T
         for _ in range(max_iter):
             residual = self.distort(xy) - target

@@ -13,10 +13,14 @@ from numpy.testing import assert_allclose, assert_array_equal
 from app.numerics.errors import ParameterError
 from app.numerics.plate import Plate
 from app.numerics.simulate import (
+    LENS_PRESETS,
     REFERENCE_PLATE,
     Bump,
+    Lens,
     Ripple,
     SimulatedDevice,
+    camera_plate,
+    lens_preset,
     simulate_plate,
 )
 
@@ -344,3 +348,163 @@ def test_points_must_be_pairs():
     with pytest.raises(ParameterError) as exc:
         SimulatedDevice().distort(np.zeros((4, 3)))
     assert exc.value.message == "points must have shape (..., 2), got (4, 3)"
+
+
+# ---------------------------------------------------------------------------------------------
+# Camera lenses
+# ---------------------------------------------------------------------------------------------
+
+
+def _bare_camera(lens: Lens) -> SimulatedDevice:
+    """A camera with no rotation or anisotropy: pixels = offset + 250·(distorted mm)."""
+    return SimulatedDevice.camera_lens(
+        lens, pixel_um=4.0, rotation=0.0, anisotropy=0.0, offset_px=(4500.0, 3000.0)
+    )
+
+
+def test_brown_lens_at_a_hand_computed_point():
+    # ξ = ((10.5, 9.7) − (0.5, −0.3)) / 20 = (0.5, 0.5), r² = 0.5:
+    # radial 1 − 0.02·0.5 + 0.004·0.25 = 0.991 → (0.4955, 0.4955);
+    # tangential x: 2·1e−3·0.25 − 5e−4·(0.5 + 0.5) = 0, y: 1e−3·(0.5 + 0.5) − 2·5e−4·0.25 = 7.5e−4;
+    # distorted (0.5, −0.3) + 20·(0.4955, 0.49625) = (10.41, 9.625) mm → pixels at 250 px/mm.
+    lens = Lens("brown", (-0.02, 0.004, 0.0), 20.0, (1e-3, -5e-4), (0.5, -0.3))
+    device = _bare_camera(lens)
+    assert_allclose(device.displacement([10.5, 9.7]), [10.41 - 10.5, 9.625 - 9.7], atol=1e-14)
+    assert_allclose(device.distort([10.5, 9.7]), [7102.5, 5406.25], rtol=0, atol=1e-9)
+    # The distortion centre stays where it is.
+    assert_allclose(device.distort([0.5, -0.3]), [4500 + 125.0, 3000 - 75.0], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("lens", "xy", "expected"),
+    [
+        # ptlens at r = 1 (12 mm, the Hugin unit): a + b + c + d = 1, no change.
+        (Lens("ptlens", (0.01, -0.02, 0.005), 12.0), (7.2, 9.6), (7.2, 9.6)),
+        # ptlens at r = 0.5: 0.01/8 − 0.02/4 + 0.005/2 + 1.005 = 1.00375.
+        (Lens("ptlens", (0.01, -0.02, 0.005), 12.0), (3.6, 4.8), (3.6135, 4.818)),
+        # poly3 at r = 2: 1 + 0.01 − 0.01·4 = 0.97.
+        (Lens("poly3", (-0.01,), 12.0), (14.4, 19.2), (13.968, 18.624)),
+        # poly5 at r = 2: 1 + 0.01·4 − 0.001·16 = 1.024.
+        (Lens("poly5", (0.01, -0.001), 12.0), (14.4, 19.2), (14.7456, 19.6608)),
+        # brown, radial only, at r = 1: 1 − 0.05 + 0.01 − 0.002 = 0.958.
+        (Lens("brown", (-0.05, 0.01, -0.002), 10.0), (6.0, 8.0), (5.748, 7.664)),
+    ],
+)
+def test_lensfun_and_brown_radial_models_at_hand_computed_points(lens, xy, expected):
+    device = _bare_camera(lens)
+    assert_allclose(np.asarray(xy) + device.displacement(xy), expected, rtol=0, atol=1e-13)
+    assert_allclose(
+        device.distort(xy), 250.0 * np.asarray(expected) + [4500.0, 3000.0], rtol=0, atol=1e-9
+    )
+
+
+@pytest.mark.parametrize("name", LENS_PRESETS)
+def test_radial_distortion_follows_the_model_formula_along_rays(name):
+    # Independently of the ξ·g code path: |distorted − c| / R = r_d(r) by the formula as
+    # written in lensfun's / OpenCV's documentation, on rays from the centre (no tangential).
+    lens = dataclasses.replace(lens_preset(name), tangential=(0.0, 0.0))
+    R, k = lens.radius_mm, lens.coefficients
+    r = np.linspace(0.0, 1.9 if lens.model != "brown" else 1.05, 40)
+    formula = {
+        "brown": lambda: r * (1 + k[0] * r**2 + k[1] * r**4 + k[2] * r**6),
+        "poly3": lambda: r * (1 - k[0] + k[0] * r**2),
+        "poly5": lambda: r * (1 + k[0] * r**2 + k[1] * r**4),
+        "ptlens": lambda: r * (k[0] * r**3 + k[1] * r**2 + k[2] * r + 1 - k[0] - k[1] - k[2]),
+    }[lens.model]()
+    c = np.asarray(lens.center_mm)
+    for angle in (0.3, 2.0, 4.4):
+        direction = np.array([math.cos(angle), math.sin(angle)])
+        xy = c + R * r[:, None] * direction
+        d = xy + lens.displacement(xy) - c
+        assert_allclose(d @ direction / R, formula, rtol=0, atol=1e-14)
+        assert_allclose(d[:, 0] * direction[1] - d[:, 1] * direction[0], 0.0, atol=1e-12)
+
+
+def test_lens_presets_are_realistic():
+    frame_diag = math.hypot(18.0, 12.0)
+    for name in LENS_PRESETS:
+        lens = lens_preset(name)
+        d = lens.corner_distortion()
+        if name == "brown-wide":
+            assert -0.08 < d < -0.05
+        else:
+            assert 0.005 <= abs(d) <= 0.03, (name, d)
+        # Decentred by up to a few % of the frame.
+        assert math.hypot(*lens.center_mm) < 0.04 * 36.0
+        expected_r = frame_diag if lens.model == "brown" else 12.0
+        assert lens.radius_mm == pytest.approx(expected_r)
+    signs = {np.sign(lens_preset(n).corner_distortion()) for n in LENS_PRESETS}
+    assert signs == {-1.0, 1.0}  # barrel and pincushion
+
+
+def test_camera_lens_device_units_and_noise():
+    plate = camera_plate(5, 7)
+    assert (plate.rows, plate.cols, plate.step_x, plate.step_y) == (5, 7, 6.0, 6.0)
+    assert plate.extent == (-18.0, 18.0, -12.0, 12.0)
+    device = SimulatedDevice.camera_lens("brown-barrel", plate, pixel_um=4.0)
+    assert device.scale == 250.0 and device.lens == lens_preset("brown-barrel")
+    # A 36 mm frame is ~9000 pixels wide, centred near (4500, 3000).
+    uv = device.distort(plate.ideal_nodes())
+    assert_allclose(uv[..., 0].max() - uv[..., 0].min(), 9000, rtol=0.03)
+    assert_allclose(device.distort(np.zeros(2)), [4503.4, 2997.9], atol=3.0)
+    sim = simulate_plate(plate, device, repetitions=200, noise_um=1.0, seed=3)
+    # 1 µm on the plate is 0.25 px.
+    err = sim.measurement.samples - sim.true_uv
+    assert abs(err.std() / 0.25 - 1) < 0.05
+    assert_allclose(sim.true_uv, uv, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", LENS_PRESETS)
+def test_lens_jacobian_inverse_and_no_fold(name):
+    plate = camera_plate(25, 37)
+    device = SimulatedDevice.camera_lens(name, plate)
+    p = dense_grid(plate, 17).reshape(-1, 2)
+    h = 1e-5
+    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
+    fd = np.stack(
+        [
+            (device.distort(p + ex) - device.distort(p - ex)) / (2 * h),
+            (device.distort(p + ey) - device.distort(p - ey)) / (2 * h),
+        ],
+        axis=-1,
+    )
+    assert_allclose(device.distort_jacobian(p), fd, rtol=0, atol=1e-6 * device.scale)
+    g = dense_grid(plate, 121)
+    assert (np.linalg.det(device.distort_jacobian(g)) > 0).all()
+    assert np.linalg.norm(device.displacement_jacobian(g), ord=2, axis=(-2, -1)).max() < 0.25
+    assert_allclose(device.undistort(device.distort(g)), g, rtol=0, atol=1e-9)
+
+
+def test_ptlens_jacobian_at_its_centre():
+    # The ptlens r-term is not smooth at r = 0, but its Jacobian is finite there: g(0) − 1.
+    lens = Lens("ptlens", (0.004, -0.018, 0.01), 12.0, center_mm=(0.3, 0.2))
+    J = lens.displacement_jacobian(np.array([0.3, 0.2]))
+    assert_allclose(J, (-0.004 + 0.018 - 0.01) * np.eye(2), atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (
+            lambda: Lens("fisheye", (0.1,), 10.0),
+            "Lens.model must be one of brown, poly3, poly5, ptlens, got 'fisheye'",
+        ),
+        (
+            lambda: Lens("poly5", (0.1,), 10.0),
+            "Lens.coefficients of a poly5 lens must be 2 numbers, got (0.1,)",
+        ),
+        (lambda: Lens("poly3", (0.1,), 0.0), "Lens.radius_mm must be positive, got 0.0"),
+        (
+            lambda: lens_preset("fisheye"),
+            "unknown lens preset 'fisheye'; known: " + ", ".join(LENS_PRESETS),
+        ),
+        (
+            lambda: SimulatedDevice(lens="brown"),  # type: ignore[arg-type]
+            "SimulatedDevice: lens must be a Lens or None, got 'brown'",
+        ),
+    ],
+)
+def test_degenerate_lenses(make, message):
+    with pytest.raises(ParameterError) as exc:
+        make()
+    assert exc.value.message == message
