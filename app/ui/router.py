@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from http import HTTPStatus
 from pathlib import Path
 from typing import Annotated, Any
+from urllib.parse import urlencode, urlsplit
 
 import orjson
 from fastapi import APIRouter, Depends, Query, Request
@@ -215,10 +216,25 @@ async def error_page(request: Request, status: int, detail: str) -> Response:
 
 
 def safe_target(target: str | None) -> str:
-    """Only our own pages: no open redirect to another site."""
-    if target and target.startswith("/ui") and not target.startswith("//"):
-        return target
-    return "/ui"
+    """Only our own pages (a path under ``/ui``, with its query): no open redirect to another
+    site, whatever the spelling (``//host``, ``/\\host``, ``https:``, control characters)."""
+    if not target or len(target) > 2000 or any(c < " " or c in "\\\x7f" for c in target):
+        return "/ui"
+    parts = urlsplit(target)
+    if parts.scheme or parts.netloc or parts.fragment:
+        return "/ui"
+    if parts.path != "/ui" and not parts.path.startswith("/ui/"):
+        return "/ui"
+    if any(segment in (".", "..") for segment in parts.path.split("/")):
+        return "/ui"
+    return target
+
+
+def signin_redirect(target: str) -> RedirectResponse:
+    """To the sign-in form, with the page asked for (path and whole query) as ``next``."""
+    return RedirectResponse(
+        "/ui/signin?" + urlencode({"next": safe_target(target)}), status_code=303
+    )
 
 
 class UIRoute(APIRoute):
@@ -231,7 +247,7 @@ class UIRoute(APIRoute):
             try:
                 return await handler(request)
             except SignInRequiredError as exc:
-                return RedirectResponse(f"/ui/signin?next={exc.target}", status_code=303)
+                return signin_redirect(exc.target)
             except AppError as exc:
                 return await error_page(request, exc.status, exc.detail)
             except CalibrationError as exc:

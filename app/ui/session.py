@@ -1,25 +1,30 @@
 """Browser sessions: an API key signed into a cookie, and CSRF tokens for every form.
 
-The cookie holds the SHA-256 of the key's secret (never the secret), a CSRF token
-and the time of sign-in, as base64 JSON followed by an HMAC-SHA256 signature. It
-is ``HttpOnly`` and ``SameSite=Lax`` (``Secure`` on https). Every request looks
-the key up again through :mod:`app.auth` — the same verification, cache and
-revocation as the API — so the cookie grants exactly the key's role, no more and
-no longer. A visitor who has not signed in gets an anonymous cookie with a CSRF
-token only, so that the sign-in form is protected too (login CSRF).
+The cookie holds the SHA-256 of the key's secret (never the secret) and a CSRF
+token, signed and timestamped by itsdangerous's ``URLSafeTimedSerializer`` (the
+signer Starlette's own sessions use): the signing time is the sign-in time, and a
+cookie older than the session lifetime — or dated in the future beyond a small
+clock skew between replicas — is worthless. Its payload is checked for shape, so
+a validly signed but odd value (a list where a string belongs) is refused like a
+forgery, never a 500. It is ``HttpOnly`` and ``SameSite=Lax`` (``Secure`` on
+https). Every request looks the key up again through :mod:`app.auth` — the same
+verification, cache and revocation as the API — so the cookie grants exactly the
+key's role, no more and no longer. A visitor who has not signed in gets an
+anonymous cookie with a CSRF token only, so that the sign-in form is protected
+too (login CSRF).
 """
 
 from __future__ import annotations
 
-import base64
-import hashlib
 import hmac
+import re
 import secrets
 import time
 from dataclasses import dataclass
+from typing import Any
 
-import orjson
 from fastapi import Request
+from itsdangerous import BadData, URLSafeTimedSerializer
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
@@ -34,7 +39,8 @@ CSRF_FIELD = "csrf_token"
 
 @dataclass(frozen=True)
 class Session:
-    """One browser's session; ``key_hash`` is None before sign-in."""
+    """One browser's session; ``key_hash`` is None before sign-in. ``issued`` is read back
+    from the cookie's signature (when it was signed); encoding ignores it."""
 
     csrf: str
     key_hash: str | None = None
@@ -49,41 +55,50 @@ class Session:
         return Session(csrf=secrets.token_urlsafe(24), key_hash=key_hash, issued=time.time())
 
 
+#: Replicas' clocks may differ a little: a cookie signed this far in the future still counts.
+CLOCK_SKEW_S = 60.0
+#: The longest cookie value decoded at all (a real one is about 150 characters).
+MAX_COOKIE_CHARS = 1024
+KEY_HASH = re.compile(r"[0-9a-f]{64}")
+CSRF_TOKEN = re.compile(r"[A-Za-z0-9_-]{16,64}")
+
+
+def _session_of(data: Any, issued: float) -> Session | None:
+    """The session in a verified payload, or None unless it has exactly the expected shape."""
+    if not isinstance(data, dict) or set(data) != {"c", "k"}:
+        return None
+    csrf, key_hash = data["c"], data["k"]
+    if not isinstance(csrf, str) or not CSRF_TOKEN.fullmatch(csrf):
+        return None
+    if key_hash is not None and (not isinstance(key_hash, str) or not KEY_HASH.fullmatch(key_hash)):
+        return None
+    return Session(csrf=csrf, key_hash=key_hash, issued=issued)
+
+
 class SessionCodec:
-    """Sign and verify session cookies with one key and a maximum age."""
+    """Sign and verify session cookies with one key and a maximum age (itsdangerous)."""
 
     def __init__(self, key: bytes, max_age_s: float) -> None:
-        self._key = key
+        self._serializer = URLSafeTimedSerializer(key, salt="calib-ui-session")
         self.max_age_s = max_age_s
 
-    def _sign(self, payload: bytes) -> str:
-        mac = hmac.new(self._key, payload, hashlib.sha256).digest()
-        return base64.urlsafe_b64encode(mac).decode().rstrip("=")
-
     def encode(self, session: Session) -> str:
-        payload = orjson.dumps({"c": session.csrf, "k": session.key_hash, "t": session.issued})
-        body = base64.urlsafe_b64encode(payload).decode().rstrip("=")
-        return f"{body}.{self._sign(payload)}"
+        """The cookie value; its timestamp (the session's start) is the time of signing."""
+        return self._serializer.dumps({"c": session.csrf, "k": session.key_hash})
 
     def decode(self, value: str | None) -> Session | None:
         """The session in a cookie value; None when absent, forged, malformed or expired."""
-        if not value or "." not in value:
-            return None
-        body, _, mac = value.partition(".")
-        try:
-            payload = base64.urlsafe_b64decode(body + "=" * (-len(body) % 4))
-        except ValueError:
-            return None
-        if not hmac.compare_digest(mac, self._sign(payload)):
+        if not value or len(value) > MAX_COOKIE_CHARS:
             return None
         try:
-            data = orjson.loads(payload)
-            session = Session(csrf=str(data["c"]), key_hash=data["k"], issued=float(data["t"]))
-        except (orjson.JSONDecodeError, KeyError, TypeError, ValueError):
+            data, signed_at = self._serializer.loads(value, return_timestamp=True)
+        except (BadData, ValueError, TypeError):
             return None
-        if time.time() - session.issued > self.max_age_s:
+        issued = signed_at.timestamp()
+        age = time.time() - issued
+        if not -CLOCK_SKEW_S <= age <= self.max_age_s:
             return None
-        return session
+        return _session_of(data, issued)
 
 
 def set_cookie(

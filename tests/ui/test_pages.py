@@ -40,7 +40,8 @@ def test_root_leads_to_the_browser_and_pages_need_sign_in(client: TestClient) ->
     r = web.get("/")
     assert r.status_code == 303 and r.headers["location"] == "/ui"
     r = web.get("/ui/devices/x?tab=1")
-    assert r.status_code == 303 and r.headers["location"] == "/ui/signin?next=/ui/devices/x?tab=1"
+    assert r.status_code == 303
+    assert r.headers["location"] == "/ui/signin?next=%2Fui%2Fdevices%2Fx%3Ftab%3D1"
     image = web.get("/ui/devices/x/calibrations/1/plots/distortion.svg")
     assert image.status_code == 303
 

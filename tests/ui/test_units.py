@@ -21,18 +21,21 @@ def test_session_round_trip_and_forgeries() -> None:
     codec = SessionCodec(KEY, 3600)
     session = Session.anonymous().signed_in("ab" * 32)
     value = codec.encode(session)
-    assert codec.decode(value) == session
-    body, _, mac = value.partition(".")
-    assert codec.decode(f"{body}x.{mac}") is None
-    assert codec.decode(f"{body}.{mac[::-1]}") is None
+    decoded = codec.decode(value)
+    assert decoded is not None
+    assert (decoded.csrf, decoded.key_hash) == (session.csrf, session.key_hash)
+    assert codec.decode(value[:-1] + ("A" if value[-1] != "A" else "B")) is None
+    assert codec.decode("x" + value) is None
     assert SessionCodec(b"other" * 8, 3600).decode(value) is None
     assert codec.decode("garbage") is None and codec.decode(None) is None
 
 
-def test_session_expires() -> None:
+def test_session_expires(monkeypatch: pytest.MonkeyPatch) -> None:
     codec = SessionCodec(KEY, 10)
-    old = Session(csrf="t", key_hash="h", issued=time.time() - 11)
-    assert codec.decode(codec.encode(old)) is None
+    value = codec.encode(Session(csrf="t" * 32, key_hash="h" * 64))
+    later = time.time() + 11
+    monkeypatch.setattr(time, "time", lambda: later)
+    assert codec.decode(value) is None
 
 
 def test_sign_in_rotates_the_csrf_token() -> None:
