@@ -20,7 +20,7 @@ from threadpoolctl import ThreadpoolController
 
 from .errors import EstimationError
 from .lattice import NodeData
-from .models import CalibrationModel, fit_combined, fit_grid, fit_polynomial
+from .models import CalibrationModel, fit_combined, fit_grid, fit_polynomial, fit_radial
 from .params import FitParams
 from .plate import Measurement
 from .report import UM_PER_MM, accuracy_report, figures, summary_of
@@ -42,7 +42,13 @@ def fit_model(data: NodeData, params: FitParams) -> CalibrationModel:
             params.residual_step,
             params.residual_values,
             params.inverse,
+            base=params.combined_base,
+            interpolant=params.residual_interpolant,
+            radial_terms=params.radial_terms,
+            tangential=params.tangential,
         )
+    if params.method == "radial":
+        return fit_radial(data, params.radial_terms, params.tangential, params.inverse)
     raise EstimationError(f"fit_model needs a concrete method, got {params.method!r}")
 
 

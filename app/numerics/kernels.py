@@ -48,7 +48,7 @@ import numpy as np
 from numba import njit, types
 from numpy.typing import NDArray
 
-from . import _generated
+from . import _generated, pointkernels
 from .kernelgen import BLOCK, DEGREES, LOCATOR_DEGREES
 
 #: Batches at least this large run on all threads. A parallel call costs ~20 µs more
@@ -58,7 +58,13 @@ from .kernelgen import BLOCK, DEGREES, LOCATOR_DEGREES
 #: below ~15 % and the idle gain is ~35 %. One-pass kernels take ~5 ns a point …
 PARALLEL_THRESHOLD = 32_768
 #: … the iterative ones 15–25 ns.
-PARALLEL_THRESHOLDS = {"poly_newton": 8_192, "combined_forward": 8_192, "grid_forward": 8_192}
+PARALLEL_THRESHOLDS = {
+    "poly_newton": 8_192,
+    "combined_forward": 8_192,
+    "grid_forward": 8_192,
+    "radial_newton": 8_192,
+    "patch_fixed_point": 8_192,
+}
 
 # Inputs are declared read-only (writable arrays convert to them; cached, shared
 # models keep theirs frozen); outputs are writable.
@@ -85,6 +91,12 @@ SIGNATURES = {
     "table_add": types.void(_R2, _R1, _R1, _R1, _f, _R3, _W2),
     "grid_inverse": types.void(_R2, _R1, _i, _i, _R3, _f, _W2, _WB1),
     "rect_ood": types.void(_R2, _R1, _f, _WB1),
+    # Hand-written kernels (pointkernels.py).
+    "radial_eval": types.void(_R2, _R1, _W2),
+    "radial_eval_rect": types.void(_R2, _R1, _R1, _f, _W2, _WB1),
+    "radial_newton": types.void(_R2, _R2, _R1, _f, _f, _i, _W2, _WB1),
+    "patch_add": types.void(_R2, _R1, _R1, _R1, _f, _R3, _W2),
+    "patch_fixed_point": types.void(_R2, _R1, _R1, _R1, _f, _R3, _R1, _f, _f, _i, _W2, _WB1, _WB1),
 }
 PER_DEGREE = {
     "poly_eval": DEGREES,
@@ -111,7 +123,8 @@ def worker(name: str, degree: int = 0) -> Worker:
         with _lock:
             fn = _workers.get(key)
             if fn is None:
-                py = getattr(_generated, _source_name(name, degree))
+                src = _source_name(name, degree)
+                py = getattr(_generated, src, None) or getattr(pointkernels, src)
                 sig = types.void(_COUNTER, _i, *SIGNATURES[name].args)
                 fn = njit(sig, cache=True, nogil=True, error_model="numpy")(py)
                 _workers[key] = fn

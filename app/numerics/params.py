@@ -14,13 +14,15 @@ from typing import Any, Literal
 
 from .errors import ParameterError
 
-Method = Literal["poly", "interp", "combined", "auto"]
+Method = Literal["poly", "interp", "combined", "radial", "auto"]
 Basis = Literal["monomial", "chebyshev", "legendre", "orthogonal"]
 ResidualValues = Literal["nodes", "lsq"]
+CombinedBase = Literal["poly", "radial"]
+ResidualInterpolant = Literal["bilinear", "spline"]
 InverseMode = Literal["fit", "exact"]
 Extrapolation = Literal["flag", "nan", "error"]
 
-METHODS = ("poly", "interp", "combined", "auto")
+METHODS = ("poly", "interp", "combined", "radial", "auto")
 BASES = ("monomial", "chebyshev", "legendre", "orthogonal")
 MIN_DEGREE, MAX_DEGREE = 1, 7
 #: Above this degree a fit is made but warned about: it oscillates between nodes.
@@ -45,6 +47,14 @@ class FitParams:
     max_r_max_um: float | None = None
     stability_p: float = 0.05
     auto_activate: bool = True
+    #: The lens model (method ``radial``, and the radial base of ``combined``).
+    radial_terms: int = 3
+    tangential: bool = True
+    #: The combined method's stage 1 (``poly`` of ``degree``, or ``radial``) and its
+    #: residual map (``bilinear`` every ``residual_step`` nodes as in the 1986 method,
+    #: or ``spline``: a smoothing spline at every node, smoothing chosen by GCV).
+    combined_base: CombinedBase = "poly"
+    residual_interpolant: ResidualInterpolant = "bilinear"
 
     def __post_init__(self) -> None:
         _check_choice("method", self.method, METHODS)
@@ -68,10 +78,23 @@ class FitParams:
             raise ParameterError(
                 f"stability_p must be a number in (0, 0.5), got {p!r}", "stability_p"
             )
-        if not isinstance(self.auto_activate, bool):
+        for name in ("auto_activate", "tangential"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParameterError(
+                    f"{name} must be true or false, got {getattr(self, name)!r}", name
+                )
+        _check_int("radial_terms", self.radial_terms, 1, 4)
+        _check_choice("combined_base", self.combined_base, ("poly", "radial"))
+        _check_choice("residual_interpolant", self.residual_interpolant, ("bilinear", "spline"))
+        if (
+            self.method == "combined"
+            and self.residual_interpolant == "spline"
+            and self.residual_step != 1
+        ):
             raise ParameterError(
-                f"auto_activate must be true or false, got {self.auto_activate!r}",
-                "auto_activate",
+                "residual_step must be 1 with residual_interpolant 'spline' (the spline "
+                f"takes every node and chooses its own smoothing), got {self.residual_step}",
+                "residual_step",
             )
 
     @classmethod
@@ -121,7 +144,7 @@ FIELD_NAMES = tuple(f.name for f in dataclasses.fields(FitParams))
 PRESETS: dict[str, dict[str, Any]] = {
     "measuring-table": {"method": "poly", "degree": 1, "basis": "orthogonal"},
     "scanner": {"method": "poly", "degree": 5, "basis": "orthogonal"},
-    "camera": {"method": "poly", "degree": 5, "basis": "orthogonal", "inverse": "exact"},
+    "camera": {"method": "radial", "radial_terms": 3, "tangential": True, "inverse": "exact"},
     "realtime": {"method": "combined", "degree": 3, "residual_step": 1},
     "dense-plate": {"method": "interp"},
     "commissioning": {"method": "auto"},

@@ -34,7 +34,8 @@ OCTET = {"Content-Type": "application/octet-stream"}
 NPY = {"Content-Type": "application/x-npy"}
 KNOWN = (
     "method, degree, basis, residual_step, residual_values, weights, inverse, "
-    "extrapolation, max_s_r_um, max_r_max_um, stability_p, auto_activate"
+    "extrapolation, max_s_r_um, max_r_max_um, stability_p, auto_activate, radial_terms, "
+    "tangential, combined_base, residual_interpolant"
 )
 
 
@@ -235,7 +236,7 @@ CASES: list[tuple[str, str, str, Any, str, int, str]] = [
         lambda w: {"json": {"grid_id": w.grid, "params": {"method": "spline"}}},
         "operator",
         422,
-        "method must be one of 'poly', 'interp', 'combined', 'auto', got 'spline'",
+        "method must be one of 'poly', 'interp', 'combined', 'radial', 'auto', got 'spline'",
     ),
     (
         "fit without grid_id",

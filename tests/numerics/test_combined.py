@@ -32,7 +32,7 @@ def test_forward_solves_the_fixed_point_equation() -> None:
     xy = points_on_plate(plate, 2000, seed=5, margin=1.0)
     uv = model.inverse(xy, exact=True).points
     x = model.forward(uv).points
-    p = model.forward_poly(uv)
+    p = model.forward_base(uv)
     d = np.zeros_like(x)
     model.forward_table.add_to(model.lattice, x, d)
     assert_allclose(x, p + d, rtol=0, atol=1e-12)
@@ -44,7 +44,7 @@ def test_forward_solves_the_fixed_point_equation() -> None:
 def test_inverse_is_polynomial_plus_table(scanner) -> None:
     model = fit_combined(node_data(scanner), 3, "chebyshev", 2, "lsq")
     xy = points_on_plate(scanner.plate, 100, seed=6)
-    expected = model.inverse_poly(xy)
+    expected = model.inverse_base(xy)
     model.inverse_table.add_to(model.lattice, xy, expected)
     assert_allclose(model.inverse(xy).points, expected, rtol=1e-15)
 
@@ -91,5 +91,5 @@ def test_combined_beats_its_own_stage_one(mode: str) -> None:
     model = fit_combined(data, 3, "orthogonal", 1, mode)
     U, X, *_ = data.flat()
     combined = np.abs(model.forward(U).points - X).max()
-    stage1 = np.abs(model.forward_poly(U) - X).max()
+    stage1 = np.abs(model.forward_base(U) - X).max()
     assert combined < 0.2 * stage1

@@ -130,7 +130,7 @@ def test_inverse_variance_needs_repetitions() -> None:
     [
         (
             {"method": "spline"},
-            "method must be one of 'poly', 'interp', 'combined', 'auto', got 'spline'",
+            "method must be one of 'poly', 'interp', 'combined', 'radial', 'auto', got 'spline'",
         ),
         ({"degree": 0}, "degree must be between 1 and 7, got 0"),
         ({"degree": 3.0}, "degree must be an integer, got 3.0"),

@@ -37,12 +37,21 @@ from .base import (
 from .combined import CombinedModel, fit_combined
 from .grid import GridModel, fit_grid
 from .polynomial import PolynomialModel, fit_polynomial
-from .residual import ResidualTable, build_residual_table, coarse_indices, lsq_bilinear_spline
+from .radial import RadialMap, RadialModel, fit_radial, fit_radial_map
+from .residual import (
+    PatchTable,
+    ResidualTable,
+    build_residual_table,
+    coarse_indices,
+    lsq_bilinear_spline,
+    spline_table,
+)
 
 MODEL_TYPES: dict[str, type[CalibrationModel]] = {
     "poly": PolynomialModel,
     "interp": GridModel,
     "combined": CombinedModel,
+    "radial": RadialModel,
 }
 
 __all__ = [
@@ -57,7 +66,10 @@ __all__ = [
     "CalibrationModel",
     "CombinedModel",
     "GridModel",
+    "PatchTable",
     "PolynomialModel",
+    "RadialMap",
+    "RadialModel",
     "ResidualTable",
     "TransformResult",
     "apply_policy",
@@ -66,6 +78,9 @@ __all__ = [
     "fit_combined",
     "fit_grid",
     "fit_polynomial",
+    "fit_radial",
+    "fit_radial_map",
     "lsq_bilinear_spline",
     "newton_tolerance",
+    "spline_table",
 ]

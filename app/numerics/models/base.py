@@ -197,9 +197,11 @@ def newton_tolerance(window: Window) -> float:
     return max(NEWTON_TOL, 8.0 * np.finfo(np.float64).eps * largest)
 
 
-def orientation(poly: Poly2D) -> float:
-    """Sign of the forward Jacobian determinant at the window centre (+1 or −1)."""
-    det = np.linalg.det(poly.jacobian(np.array([poly.window.center]))[0])
+def orientation(base: Any) -> float:
+    """Sign of a map's Jacobian determinant at its reference point (+1 or −1): the
+    window centre of a polynomial, the distortion centre of a radial map."""
+    centre = base.window.center if isinstance(base, Poly2D) else base.center
+    det = np.linalg.det(base.jacobian(np.array([centre]))[0])
     return 1.0 if det > 0 else -1.0
 
 

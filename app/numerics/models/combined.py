@@ -1,4 +1,12 @@
-"""Low-degree polynomial plus interpolated residual maps (SPEC 4.3)."""
+"""A base transform plus interpolated residual maps (SPEC 4.3, 4.6).
+
+Stage 1 is a low-degree polynomial (the 1986 method) or the radial lens model;
+stage 2 tabulates its residuals on the ideal lattice, as a bilinear table every k
+nodes (``nodes`` or ``lsq`` values) or as a smoothing spline at every node.
+The polynomial base with a bilinear table runs the fused ``combined_forward``
+kernel, which reproduces the original method bit for bit; every other pairing
+evaluates the base, then solves the fixed point on the residual map's patches.
+"""
 
 from __future__ import annotations
 
@@ -13,58 +21,137 @@ from ..poly import Conditioning, Poly2D, fit_poly
 from .base import (
     FIXED_POINT_MAXIT,
     FIXED_POINT_TOL,
+    BoolArray,
     CalibrationModel,
     FloatArray,
     TransformResult,
+    freeze,
     newton_poly,
+    orientation,
     outline_margin,
 )
-from .polynomial import PolynomialPair
-from .residual import ResidualTable, build_residual_table
+from .radial import RadialMap, fit_radial_map
+from .residual import PatchTable, ResidualTable, build_residual_table, spline_table
+
+BaseMap = Poly2D | RadialMap
+ResidualMap = ResidualTable | PatchTable
+
+
+def base_of_dict(d: dict[str, Any]) -> BaseMap:
+    return RadialMap.from_dict(d) if d.get("kind") == "radial" else Poly2D.from_dict(d)
+
+
+def solve_base(
+    base: BaseMap, targets: FloatArray, start: FloatArray, orient: float
+) -> tuple[FloatArray, BoolArray]:
+    """Inputs u with base(u) = targets, by Newton from ``start``."""
+    if isinstance(base, RadialMap):
+        return base.solve(targets, start, orient)
+    return newton_poly(base, targets, start, orient)
 
 
 @dataclass(frozen=True, eq=False)
-class CombinedModel(PolynomialPair, CalibrationModel):
-    """Low-degree polynomial plus interpolated residual maps (SPEC 4.3).
+class CombinedModel(CalibrationModel):
+    """A base map plus residual maps on the ideal lattice.
 
-    Forward: x = P(u) + D(x), D tabulated on the ideal lattice, solved by fixed-point
-    iteration. Inverse: u = Q(x) + E(x), E the inverse residual table.
+    Forward: x = B(u) + D(x), solved by fixed-point iteration from x = B(u).
+    Inverse: u = B'(x) + E(x), B' the separately fitted inverse base and E its
+    residual map, or the exact inverse: B(u) = x − D(x) solved by Newton on B.
     """
 
     method: ClassVar[str] = "combined"
     lattice: Lattice
-    forward_poly: Poly2D
-    inverse_poly: Poly2D
-    forward_table: ResidualTable
-    inverse_table: ResidualTable
+    forward_base: BaseMap
+    inverse_base: BaseMap
+    forward_table: ResidualMap
+    inverse_table: ResidualMap
     domain_margin: float
     inverse_mode: str = "fit"
-    forward_conditioning: Conditioning | None = None
-    inverse_conditioning: Conditioning | None = None
+    forward_conditioning: Conditioning | dict[str, Any] | None = None
+    inverse_conditioning: Conditioning | dict[str, Any] | None = None
     _rect: FloatArray = field(init=False, repr=False)
     _orient: float = field(init=False, repr=False)
+    _patches: PatchTable | None = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        rect = self.lattice.rect
+        freeze(rect)
+        object.__setattr__(self, "_rect", rect)
+        object.__setattr__(self, "_orient", orientation(self.forward_base))
+        table = self.forward_table
+        patches = None
+        if not self.is_1986:
+            patches = PatchTable.of_bilinear(table) if isinstance(table, ResidualTable) else table
+        object.__setattr__(self, "_patches", patches)
+
+    @property
+    def is_1986(self) -> bool:
+        """The original method: a polynomial base and bilinear residual tables."""
+        return isinstance(self.forward_base, Poly2D) and isinstance(
+            self.forward_table, ResidualTable
+        )
+
+    @property
+    def base_kind(self) -> str:
+        return "radial" if isinstance(self.forward_base, RadialMap) else "poly"
+
+    @property
+    def interpolant(self) -> str:
+        return "bilinear" if isinstance(self.forward_table, ResidualTable) else "spline"
+
+    @property
+    def _dom_tol(self) -> float:
+        """mm around the plate rectangle inside the forward domain."""
+        return self.domain_margin + self.domain_tolerance
+
+    @property
+    def _fixed_point_tol(self) -> float:
+        return FIXED_POINT_TOL * (1.0 + self.lattice.span)
 
     def _forward(self, pts: FloatArray) -> TransformResult:
         n = pts.shape[0]
         out = np.empty_like(pts)
         ood = np.empty(n, dtype=np.bool_)
         bad = np.empty(n, dtype=np.bool_)
-        p, tab, lat = self.forward_poly, self.forward_table, self.lattice
+        lat = self.lattice
+        if self._patches is None:
+            p, tab = self.forward_base, self.forward_table
+            assert isinstance(p, Poly2D) and isinstance(tab, ResidualTable)
+            kernels.run(
+                "combined_forward",
+                p.degree,
+                n,
+                pts,
+                p._kwin,
+                p._kc,
+                lat.kernel_array,
+                tab.idx_x,
+                tab.idx_y,
+                float(tab.step),
+                tab.values,
+                self._rect,
+                self._dom_tol,
+                self._fixed_point_tol,
+                FIXED_POINT_MAXIT,
+                out,
+                ood,
+                bad,
+            )
+            return TransformResult(out, ood, bad)
+        patches = self._patches
         kernels.run(
-            "combined_forward",
-            p.degree,
+            "patch_fixed_point",
+            0,
             n,
-            pts,
-            p._kwin,
-            p._kc,
+            self.forward_base(pts),
             lat.kernel_array,
-            tab.idx_x,
-            tab.idx_y,
-            float(tab.step),
-            tab.values,
+            patches.idx_x,
+            patches.idx_y,
+            float(patches.step),
+            patches.coef,
             self._rect,
             self._dom_tol,
-            FIXED_POINT_TOL * (1.0 + lat.span),
+            self._fixed_point_tol,
             FIXED_POINT_MAXIT,
             out,
             ood,
@@ -73,40 +160,78 @@ class CombinedModel(PolynomialPair, CalibrationModel):
         return TransformResult(out, ood, bad)
 
     def _inverse_fit(self, pts: FloatArray) -> TransformResult:
-        out = self.inverse_poly(pts)
+        out = self.inverse_base(pts)
         self.inverse_table.add_to(self.lattice, pts, out)
         return TransformResult(
             out, self._inverse_domain(pts), np.zeros(pts.shape[0], dtype=np.bool_)
         )
 
     def _inverse_exact(self, pts: FloatArray) -> TransformResult:
-        # forward(u) = x  ⇔  P(u) = x − D(x), with x known: Newton on P alone.
+        # forward(u) = x  ⇔  B(u) = x − D(x), with x known: Newton on B alone.
         targets = np.array(pts)
         correction = np.zeros_like(pts)
         self.forward_table.add_to(self.lattice, pts, correction)
         targets -= correction
         start = self._inverse_fit(pts).points
-        out, bad = newton_poly(self.forward_poly, targets, start, self._orient)
+        out, bad = solve_base(self.forward_base, targets, start, self._orient)
         return TransformResult(out, self._inverse_domain(pts), bad)
+
+    @property
+    def conditioning(self) -> dict[str, Any]:
+        return {
+            name: cond.to_dict() if isinstance(cond, Conditioning) else cond
+            for name, cond in (
+                ("forward", self.forward_conditioning),
+                ("inverse", self.inverse_conditioning),
+            )
+        }
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            **self._pair_dict(),
+            "method": self.method,
+            "lattice": self.lattice.to_dict(),
+            "inverse_mode": self.inverse_mode,
+            "domain_margin": self.domain_margin,
+            "base": self.base_kind,
+            "residual_interpolant": self.interpolant,
+            "forward": self.forward_base.to_dict(),
+            "inverse": self.inverse_base.to_dict(),
             "forward_table": self.forward_table.to_dict(),
             "inverse_table": self.inverse_table.to_dict(),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CombinedModel:
+        table: type[ResidualTable] | type[PatchTable] = (
+            PatchTable if d.get("residual_interpolant") == "spline" else ResidualTable
+        )
         return cls(
             Lattice.from_dict(d["lattice"]),
-            Poly2D.from_dict(d["forward"]),
-            Poly2D.from_dict(d["inverse"]),
-            ResidualTable.from_dict(d["forward_table"]),
-            ResidualTable.from_dict(d["inverse_table"]),
+            base_of_dict(d["forward"]),
+            base_of_dict(d["inverse"]),
+            table.from_dict(d["forward_table"]),
+            table.from_dict(d["inverse_table"]),
             float(d["domain_margin"]),
             str(d["inverse_mode"]),
         )
+
+
+def _fit_base(
+    data: NodeData, base: str, degree: int, basis: str, radial_terms: int, tangential: bool
+) -> tuple[tuple[BaseMap, Any], tuple[BaseMap, Any]]:
+    """Stage 1 in both directions: (map, conditioning) forward and inverse."""
+    U, X, w, rows, cols = data.flat()
+    if base == "radial":
+        f = fit_radial_map(U, X, w, radial_terms, tangential, what="combined forward radial")
+        i = fit_radial_map(X, U, w, radial_terms, tangential, what="combined inverse radial")
+        return (f.map, f.diagnostics), (i.map, i.diagnostics)
+    fp = fit_poly(
+        U, X, w, degree, basis, index_rows=rows, index_cols=cols, what="combined forward polynomial"
+    )
+    ip = fit_poly(
+        X, U, w, degree, basis, index_rows=rows, index_cols=cols, what="combined inverse polynomial"
+    )
+    return (fp.poly, fp.conditioning), (ip.poly, ip.conditioning)
 
 
 def fit_combined(
@@ -116,45 +241,32 @@ def fit_combined(
     residual_step: int,
     residual_values: str,
     inverse_mode: str = "fit",
+    *,
+    base: str = "poly",
+    interpolant: str = "bilinear",
+    radial_terms: int = 3,
+    tangential: bool = True,
 ) -> CombinedModel:
-    """Stage 1: polynomials of low degree; stage 2: their residual tables."""
-    U, X, w, rows, cols = data.flat()
-    fwd = fit_poly(
-        U, X, w, degree, basis, index_rows=rows, index_cols=cols, what="combined forward polynomial"
-    )
-    inv = fit_poly(
-        X, U, w, degree, basis, index_rows=rows, index_cols=cols, what="combined inverse polynomial"
-    )
+    """Stage 1: the base maps; stage 2: their residual maps."""
+    U, X, *_ = data.flat()
+    (fwd, fcond), (inv, icond) = _fit_base(data, base, degree, basis, radial_terms, tangential)
     valid = data.valid
     shape = (*valid.shape, 2)
     fres = np.full(shape, np.nan)
-    fres[valid] = X - fwd.poly(U)
+    fres[valid] = X - fwd(U)
     ires = np.full(shape, np.nan)
-    ires[valid] = U - inv.poly(X)
-    k = min(residual_step, max(data.lattice.rows, data.lattice.cols) - 1)
-    ftab = build_residual_table(data.lattice, valid, fres, data.weights, k, residual_values)
-    itab = build_residual_table(data.lattice, valid, ires, data.weights, k, residual_values)
-    model = CombinedModel(
-        data.lattice,
-        fwd.poly,
-        inv.poly,
-        ftab,
-        itab,
-        0.0,
-        inverse_mode,
-        fwd.conditioning,
-        inv.conditioning,
-    )
+    ires[valid] = U - inv(X)
+    ftab: ResidualMap
+    itab: ResidualMap
+    if interpolant == "spline":
+        ftab = spline_table(data.lattice, valid, fres)
+        itab = spline_table(data.lattice, valid, ires)
+    else:
+        k = min(residual_step, max(data.lattice.rows, data.lattice.cols) - 1)
+        ftab = build_residual_table(data.lattice, valid, fres, data.weights, k, residual_values)
+        itab = build_residual_table(data.lattice, valid, ires, data.weights, k, residual_values)
+    parts = (data.lattice, fwd, inv, ftab, itab)
+    model = CombinedModel(*parts, 0.0, inverse_mode, fcond, icond)
     fitted = model._forward(np.ascontiguousarray(U)).points
     margin = outline_margin(data.lattice, valid, X, fitted)
-    return CombinedModel(
-        data.lattice,
-        fwd.poly,
-        inv.poly,
-        ftab,
-        itab,
-        margin,
-        inverse_mode,
-        fwd.conditioning,
-        inv.conditioning,
-    )
+    return CombinedModel(*parts, margin, inverse_mode, fcond, icond)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.interpolate
 import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import NDArray
@@ -167,3 +168,194 @@ def build_residual_table(
     missing = ~valid[np.ix_(iy, ix)]
     values = np.where(missing[..., None], lsq, at_nodes)
     return ResidualTable(k, idx_x, idx_y, values, missing)
+
+
+# --------------------------------------------------------------------------- patch tables
+
+
+def _power_vandermonde() -> FloatArray:
+    """Inverse of the 4 × 4 Vandermonde matrix at s = 0, 1/3, 2/3, 1."""
+    s = np.linspace(0.0, 1.0, 4)
+    return np.linalg.inv(s[:, None] ** np.arange(4)[None, :])
+
+
+@dataclass(frozen=True, eq=False)
+class PatchTable:
+    """A residual map that is one bicubic polynomial per cell of the ideal lattice.
+
+    ``coef`` (ny − 1, nx − 1, 32): per cell (i, j) and output o, the coefficients
+    ``coef[i, j, 16 o + a + 4 b]`` of ``s^a t^b`` in the cell's local coordinates;
+    cell edges at lattice indices ``idx_x``, ``idx_y`` (every ``step``-th node).
+    ``smoothing`` records how a spline table was made (λ and GCV per output).
+    """
+
+    step: int
+    idx_x: FloatArray
+    idx_y: FloatArray
+    coef: FloatArray
+    smoothing: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("idx_x", "idx_y", "coef"):
+            arr = np.ascontiguousarray(getattr(self, name), dtype=np.float64)
+            freeze(arr)
+            object.__setattr__(self, name, arr)
+
+    @classmethod
+    def of_bilinear(cls, table: ResidualTable) -> PatchTable:
+        """The same map as a bilinear table, as patches (a + b s + c t + d s t)."""
+        v = table.values
+        p00, p10, p01, p11 = v[:-1, :-1], v[:-1, 1:], v[1:, :-1], v[1:, 1:]
+        coef = np.zeros((*p00.shape[:2], 32))
+        for o in range(2):
+            coef[..., 16 * o + 0] = p00[..., o]
+            coef[..., 16 * o + 1] = p10[..., o] - p00[..., o]
+            coef[..., 16 * o + 4] = p01[..., o] - p00[..., o]
+            coef[..., 16 * o + 5] = p11[..., o] - p10[..., o] - p01[..., o] + p00[..., o]
+        return cls(table.step, table.idx_x, table.idx_y, coef)
+
+    def add_to(self, lattice: Lattice, pts: FloatArray, out: FloatArray) -> None:
+        """out += T(pts) for (N, 2) ideal-plane positions."""
+        kernels.run(
+            "patch_add",
+            0,
+            pts.shape[0],
+            pts,
+            lattice.kernel_array,
+            self.idx_x,
+            self.idx_y,
+            float(self.step),
+            self.coef,
+            out,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "step": self.step,
+            "idx_x": self.idx_x.tolist(),
+            "idx_y": self.idx_y.tolist(),
+            "coef": self.coef.tolist(),
+            "smoothing": self.smoothing,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PatchTable:
+        return cls(
+            int(d["step"]),
+            np.array(d["idx_x"], dtype=np.float64),
+            np.array(d["idx_y"], dtype=np.float64),
+            np.array(d["coef"], dtype=np.float64),
+            d.get("smoothing"),
+        )
+
+
+#: Smoothing parameters tried by generalised cross-validation (log-spaced).
+GCV_LAMBDAS = np.logspace(-4.0, 8.0, 49)
+EM_TOL, EM_MAXIT = 1e-10, 500
+
+
+def _difference_eig(n: int) -> tuple[FloatArray, FloatArray]:
+    """Eigenvalues and vectors of DᵀD, D the second-difference matrix of n nodes."""
+    D = np.diff(np.eye(n), 2, axis=0)
+    w, V = np.linalg.eigh(D.T @ D)
+    return np.clip(w, 0.0, None), V
+
+
+class GridSmoother:
+    """Whittaker smoothing on a rows × cols lattice, the discrete smoothing spline.
+
+    Minimises Σ (y − z)² + λ (‖D_rows z‖² + ‖D_cols z‖²) over node values z, D the
+    second differences along each axis; the penalty's null space is the bilinear
+    functions. On a complete lattice the smoother is diagonal in the tensor
+    eigenbasis of the two difference matrices, so every λ costs two small products
+    and GCV(λ) = n RSS / (n − tr H)² is exact; missing nodes are filled by EM (the
+    smoothed value, iterated to the fixed point), which gives the same z as leaving
+    them out, and GCV is taken on the filled lattice with tr H scaled by the share
+    of measured nodes.
+    """
+
+    def __init__(self, rows: int, cols: int) -> None:
+        self.wy, self.Vy = _difference_eig(rows)
+        self.wx, self.Vx = _difference_eig(cols)
+        self.penalty = self.wy[:, None] + self.wx[None, :]
+
+    def _gain(self, lam: float) -> FloatArray:
+        return 1.0 / (1.0 + lam * self.penalty)
+
+    def _apply(self, y: FloatArray, lam: float) -> FloatArray:
+        return self.Vy @ (self._gain(lam) * (self.Vy.T @ y @ self.Vx)) @ self.Vx.T
+
+    def _fill(self, y: FloatArray, valid: BoolArray, lam: float) -> FloatArray:
+        z = np.where(valid, y, 0.0)
+        if valid.all():
+            return z
+        for _ in range(EM_MAXIT):
+            nz = self._apply(np.where(valid, y, z), lam)
+            done = np.max(np.abs(nz - z)[~valid]) <= EM_TOL * (1.0 + np.max(np.abs(nz)))
+            z = nz
+            if done:
+                break
+        return np.where(valid, y, z)
+
+    def _gcv_lambda(self, y: FloatArray, share: float) -> tuple[float, float, float]:
+        """(λ, GCV, effective degrees of freedom) minimising GCV on a complete lattice."""
+        coeffs = self.Vy.T @ y @ self.Vx
+        n = y.size
+        best = (np.inf, np.inf, 0.0)
+        for lam in GCV_LAMBDAS:
+            g = self._gain(float(lam))
+            rss = float(np.sum(((1.0 - g) * coeffs) ** 2))
+            edf = float(g.sum()) * share
+            # An interpolating λ (edf → n) has GCV → 0/0: never a choice.
+            score = n * rss / (n - edf) ** 2 if n - edf >= 1.0 else np.inf
+            if score < best[1]:
+                best = (float(lam), score, edf)
+        return best
+
+    def smooth(self, y: FloatArray, valid: BoolArray) -> tuple[FloatArray, dict[str, float]]:
+        """Smoothed node values of one output (rows, cols), and the chosen smoothing."""
+        share = float(valid.mean())
+        filled = np.where(valid, y, 0.0)
+        lam, score, edf = self._gcv_lambda(filled, share)
+        if not valid.all():
+            for _ in range(3):  # refill at the chosen λ, then choose again
+                filled = self._fill(y, valid, lam)
+                lam, score, edf = self._gcv_lambda(filled, share)
+        z = self._apply(filled, lam)
+        return z, {"lambda": lam, "gcv": score, "edf": edf}
+
+
+def spline_table(lattice: Lattice, valid: BoolArray, residuals: FloatArray) -> PatchTable:
+    """Smoothing-spline residual map: node values smoothed with λ chosen by GCV (per
+    output), then interpolated between nodes by the bicubic (not-a-knot) spline.
+
+    ``residuals`` (rows, cols, 2), NaN at missing nodes.
+    """
+    rows, cols = lattice.rows, lattice.cols
+    smoother = GridSmoother(rows, cols)
+    smoothed = np.empty((rows, cols, 2))
+    info = {}
+    for o, name in enumerate(("x", "y")):
+        smoothed[..., o], info[name] = smoother.smooth(residuals[..., o], valid)
+    return PatchTable(1, coarse_indices(cols, 1), coarse_indices(rows, 1), _bicubic(smoothed), info)
+
+
+def _bicubic(values: FloatArray) -> FloatArray:
+    """Per-cell power coefficients of the bicubic interpolating spline of node values."""
+    rows, cols = values.shape[:2]
+    iy, ix = np.arange(rows, dtype=float), np.arange(cols, dtype=float)
+    ky, kx = min(3, rows - 1), min(3, cols - 1)
+    local = np.linspace(0.0, 1.0, 4)
+    # Sample every cell at 4 × 4 points; within a cell the spline is one polynomial
+    # (its knots are nodes), so the samples determine the cell's coefficients exactly.
+    yy = (iy[:-1, None] + local[None, :]).ravel()
+    xx = (ix[:-1, None] + local[None, :]).ravel()
+    vinv = _power_vandermonde()
+    coef = np.empty((rows - 1, cols - 1, 32))
+    for o in range(2):
+        spline = scipy.interpolate.RectBivariateSpline(iy, ix, values[..., o], kx=kx, ky=ky, s=0)
+        F = spline(yy, xx).reshape(rows - 1, 4, cols - 1, 4).transpose(0, 2, 1, 3)
+        # F[i, j, t, s] = Σ c[b, a] s^a t^b  ⇒  c = V⁻¹ F V⁻ᵀ, flattened b-major.
+        c = np.einsum("bt,ijts,as->ijba", vinv, F, vinv)
+        coef[..., 16 * o : 16 * (o + 1)] = c.reshape(rows - 1, cols - 1, 16)
+    return coef

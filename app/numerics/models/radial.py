@@ -1,0 +1,519 @@
+"""The Brown–Conrady lens model (SPEC 4.6): ``radial``.
+
+A :class:`RadialMap` takes an input point to its normalised offset from a fitted
+distortion centre, ``d = (p − c) / scale``, distorts it radially and tangentially
+(OpenCV's k1 … k4 in r², p1, p2),
+
+    g = d · (1 + k1 r² + k2 r⁴ + k3 r⁶ + k4 r⁸) + (2 p1 dx dy + p2 (r² + 2 dx²),
+                                              p1 (r² + 2 dy²) + 2 p2 dx dy),
+
+and maps g to the output by an affine map. ``scale`` is the half-diagonal of the
+inputs' bounding box, one scale for both axes: radial symmetry needs the same unit
+along x and y, which is why this model does not use the per-axis window of the
+polynomials. A :class:`RadialModel` holds a forward map (device → plate) and a
+separately fitted inverse one (plate → device), like the polynomial model, and
+solves the exact inverse by Newton on the forward map.
+
+The fit is nonlinear least squares (Levenberg–Marquardt with the analytic
+Jacobian) from a linear start: the affine map alone, then the distortion
+coefficients and an affine correction by one linear least-squares solve with the
+centre at the middle of the data. Standard errors come from the Jacobian at the
+solution, ``σ² (JᵀWJ)⁻¹`` with σ² the weighted residual variance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+
+from .. import kernels
+from ..errors import EstimationError, ParameterError
+from ..lattice import Lattice, NodeData
+from ..poly import as_points
+from .base import (
+    NEWTON_MAXIT,
+    NEWTON_TOL,
+    BoolArray,
+    CalibrationModel,
+    FloatArray,
+    TransformResult,
+    freeze,
+    outline_margin,
+)
+
+MIN_TERMS, MAX_TERMS = 1, 4
+#: Function evaluations allowed to Levenberg–Marquardt (it takes 5–20 on real lenses).
+MAX_EVALUATIONS = 400
+
+
+@dataclass(frozen=True, eq=False)
+class RadialMap:
+    """A Brown–Conrady map R² → R² (see the module docstring).
+
+    Parameters
+    ----------
+    center
+        Distortion centre, input units.
+    scale
+        Input units per normalised unit (the half-diagonal of the fitted inputs).
+    radial
+        k1 … kn, n = 1…4.
+    tangential
+        (p1, p2), or None for a purely radial map.
+    affine
+        (2, 3) ``[[a0, a1, a2], [b0, b1, b2]]``: output = a0 + a1 gx + a2 gy, etc.
+    """
+
+    center: tuple[float, float]
+    scale: float
+    radial: tuple[float, ...]
+    tangential: tuple[float, float] | None
+    affine: FloatArray
+    _rp: FloatArray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not MIN_TERMS <= len(self.radial) <= MAX_TERMS:
+            raise ParameterError(
+                f"RadialMap: {len(self.radial)} radial terms, expected 1 to 4", "radial_terms"
+            )
+        affine = np.array(self.affine, dtype=np.float64).reshape(2, 3)
+        k = [*self.radial, *([0.0] * (MAX_TERMS - len(self.radial)))]
+        p = self.tangential or (0.0, 0.0)
+        rp = np.array(
+            [self.center[0], self.center[1], 1.0 / self.scale, *k, *p, *affine.ravel(), 0.0]
+        )
+        freeze(affine, rp)
+        object.__setattr__(self, "affine", affine)
+        object.__setattr__(self, "_rp", rp)
+
+    @property
+    def n_params(self) -> int:
+        return 2 + len(self.radial) + (2 if self.tangential is not None else 0) + 6
+
+    def __call__(self, pts: object) -> FloatArray:
+        pts = as_points(pts)
+        out = np.empty_like(pts)
+        kernels.run("radial_eval", 0, pts.shape[0], pts, self._rp, out)
+        return out
+
+    def eval_with_domain(
+        self, pts: FloatArray, rect: FloatArray, tol: float
+    ) -> tuple[FloatArray, BoolArray]:
+        """Outputs and an out-of-domain mask: True where the image leaves ``rect``."""
+        out = np.empty_like(pts)
+        ood = np.empty(pts.shape[0], dtype=np.bool_)
+        kernels.run("radial_eval_rect", 0, pts.shape[0], pts, self._rp, rect, tol, out, ood)
+        return out, ood
+
+    def eval_point(self, u: float, v: float) -> tuple[float, float]:
+        """One point in plain Python, rounding exactly as the kernel does."""
+        rp = self._rp
+        dx = (u - rp[0]) * rp[2]
+        dy = (v - rp[1]) * rp[2]
+        gx, gy = _distort(float(dx), float(dy), rp)
+        return (
+            float(rp[9] + rp[10] * gx + rp[11] * gy),
+            float(rp[12] + rp[13] * gx + rp[14] * gy),
+        )
+
+    def jacobian(self, pts: object) -> FloatArray:
+        """(N, 2, 2) ∂(output)/∂(input) (numpy, for reports and tests)."""
+        pts = as_points(pts)
+        rp = self._rp
+        dx = (pts[:, 0] - rp[0]) * rp[2]
+        dy = (pts[:, 1] - rp[1]) * rp[2]
+        gxx, gxy, gyy = _distortion_jacobian(dx, dy, rp)
+        M = self.affine[:, 1:]
+        jac = np.empty((pts.shape[0], 2, 2))
+        for o in range(2):
+            jac[:, o, 0] = (M[o, 0] * gxx + M[o, 1] * gxy) * rp[2]
+            jac[:, o, 1] = (M[o, 0] * gxy + M[o, 1] * gyy) * rp[2]
+        return jac
+
+    def orientation(self) -> float:
+        """Sign of det J at the distortion centre (+1 or −1)."""
+        det = np.linalg.det(self.jacobian(np.array([self.center]))[0])
+        return 1.0 if det > 0 else -1.0
+
+    def newton_tolerance(self) -> float:
+        """NEWTON_TOL input units, or 8 ulps of the largest input coordinate if coarser."""
+        largest = max(abs(c) for c in self.center) + 2.0 * self.scale
+        return max(NEWTON_TOL, 8.0 * np.finfo(np.float64).eps * largest)
+
+    def solve(
+        self, targets: FloatArray, start: FloatArray, orient: float
+    ) -> tuple[FloatArray, BoolArray]:
+        """Inputs u with R(u) = targets, by Newton from ``start``; flags failures."""
+        out = np.empty_like(targets)
+        bad = np.empty(targets.shape[0], dtype=np.bool_)
+        kernels.run(
+            "radial_newton",
+            0,
+            targets.shape[0],
+            targets,
+            np.ascontiguousarray(start),
+            self._rp,
+            orient,
+            self.newton_tolerance(),
+            NEWTON_MAXIT,
+            out,
+            bad,
+        )
+        return out, bad
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": "radial",
+            "center": list(self.center),
+            "scale": self.scale,
+            "radial": list(self.radial),
+            "tangential": None if self.tangential is None else list(self.tangential),
+            "affine": self.affine.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RadialMap:
+        c, t = d["center"], d["tangential"]
+        return cls(
+            (float(c[0]), float(c[1])),
+            float(d["scale"]),
+            tuple(float(k) for k in d["radial"]),
+            None if t is None else (float(t[0]), float(t[1])),
+            np.array(d["affine"], dtype=np.float64),
+        )
+
+
+def _distort(dx: Any, dy: Any, rp: FloatArray) -> tuple[Any, Any]:
+    """g(d) for scalars or arrays, with the kernel's order of operations."""
+    r2 = dx * dx + dy * dy
+    f = 1.0 + r2 * (rp[3] + r2 * (rp[4] + r2 * (rp[5] + r2 * rp[6])))
+    gx = dx * f + 2.0 * rp[7] * dx * dy + rp[8] * (r2 + 2.0 * dx * dx)
+    gy = dy * f + rp[7] * (r2 + 2.0 * dy * dy) + 2.0 * rp[8] * dx * dy
+    return gx, gy
+
+
+def _distortion_jacobian(
+    dx: FloatArray, dy: FloatArray, rp: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """∂g/∂d: (gxx, gxy = gyx, gyy)."""
+    r2 = dx * dx + dy * dy
+    f = 1.0 + r2 * (rp[3] + r2 * (rp[4] + r2 * (rp[5] + r2 * rp[6])))
+    fp = rp[3] + r2 * (2.0 * rp[4] + r2 * (3.0 * rp[5] + r2 * 4.0 * rp[6]))
+    p1, p2 = rp[7], rp[8]
+    gxx = f + 2.0 * dx * dx * fp + 2.0 * p1 * dy + 6.0 * p2 * dx
+    gxy = 2.0 * dx * dy * fp + 2.0 * p1 * dx + 2.0 * p2 * dy
+    gyy = f + 2.0 * dy * dy * fp + 6.0 * p1 * dy + 2.0 * p2 * dx
+    return gxx, gxy, gyy
+
+
+# --------------------------------------------------------------------------- fit
+
+
+@dataclass(frozen=True)
+class RadialFit:
+    """A fitted map with its parameters' standard errors and the fit's diagnostics."""
+
+    map: RadialMap
+    parameters: dict[str, Any]  # name → {"value", "stderr"} in physical units
+    diagnostics: dict[str, Any]  # rank, condition, evaluations, rms
+
+
+class _Problem:
+    """The weighted least-squares problem in normalised units.
+
+    Unknowns θ = (cx, cy, k1 … kn, [p1, p2], a0, a1, a2, b0, b1, b2): the centre as
+    an offset from the data's middle in normalised input units, the affine map to
+    normalised outputs ``(y − out_center) / out_scale``.
+    """
+
+    def __init__(
+        self,
+        inputs: FloatArray,
+        outputs: FloatArray,
+        weights: FloatArray,
+        terms: int,
+        tangential: bool,
+    ) -> None:
+        lo, hi = inputs.min(axis=0), inputs.max(axis=0)
+        self.lo, self.hi = lo, hi
+        self.c0 = (lo + hi) / 2.0
+        self.scale = float(np.hypot(*(hi - lo)) / 2.0)
+        olo, ohi = outputs.min(axis=0), outputs.max(axis=0)
+        self.oc = (olo + ohi) / 2.0
+        self.os = float(max(ohi - olo) / 2.0)
+        self.d0 = (inputs - self.c0) / self.scale
+        self.y = (outputs - self.oc) / self.os
+        self.sw = np.sqrt(weights / weights.mean())
+        self.terms, self.tangential = terms, tangential
+        self.n_params = 2 + terms + (2 if tangential else 0) + 6
+
+    def unpack(self, theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        n = self.terms
+        c = theta[:2]
+        k = theta[2 : 2 + n]
+        p = theta[2 + n : 4 + n] if self.tangential else np.zeros(2)
+        A = theta[-6:].reshape(2, 3)
+        return c, k, p, A
+
+    def rp(self, theta: FloatArray) -> FloatArray:
+        """Kernel-layout parameters in normalised units (centre c, scale 1)."""
+        c, k, p, A = self.unpack(theta)
+        kk = np.zeros(MAX_TERMS)
+        kk[: k.size] = k
+        return np.array([c[0], c[1], 1.0, *kk, *p, *A.ravel(), 0.0])
+
+    def residuals(self, theta: FloatArray) -> FloatArray:
+        rp = self.rp(theta)
+        gx, gy = _distort(self.d0[:, 0] - rp[0], self.d0[:, 1] - rp[1], rp)
+        A = rp[9:15].reshape(2, 3)
+        rx = A[0, 0] + A[0, 1] * gx + A[0, 2] * gy - self.y[:, 0]
+        ry = A[1, 0] + A[1, 1] * gx + A[1, 2] * gy - self.y[:, 1]
+        return np.concatenate([rx * self.sw, ry * self.sw])
+
+    def jacobian(self, theta: FloatArray) -> FloatArray:
+        rp = self.rp(theta)
+        dx, dy = self.d0[:, 0] - rp[0], self.d0[:, 1] - rp[1]
+        gx, gy = _distort(dx, dy, rp)
+        gxx, gxy, gyy = _distortion_jacobian(dx, dy, rp)
+        M = rp[9:15].reshape(2, 3)[:, 1:]
+        r2 = dx * dx + dy * dy
+        n = dx.size
+        one, zero = np.ones(n), np.zeros(n)
+        # ∂g/∂θ for the distortion unknowns: the centre moves d by −δc.
+        dg = [(-gxx, -gxy), (-gxy, -gyy)]
+        dg += [(dx * r2 ** (i + 1), dy * r2 ** (i + 1)) for i in range(self.terms)]
+        if self.tangential:
+            dg += [(2.0 * dx * dy, r2 + 2.0 * dy * dy), (r2 + 2.0 * dx * dx, 2.0 * dx * dy)]
+        cols_x = [M[0, 0] * a + M[0, 1] * b for a, b in dg] + [one, gx, gy, zero, zero, zero]
+        cols_y = [M[1, 0] * a + M[1, 1] * b for a, b in dg] + [zero, zero, zero, one, gx, gy]
+        J = np.concatenate([np.stack(cols_x, axis=1), np.stack(cols_y, axis=1)])
+        return J * np.concatenate([self.sw, self.sw])[:, None]
+
+    def start(self) -> FloatArray:
+        """The linear start: the affine map, then distortion terms and an affine
+        correction by one linear solve, with the centre at the middle of the data."""
+        d, y, sw = self.d0, self.y, self.sw
+        base = np.stack([np.ones(d.shape[0]), d[:, 0], d[:, 1]], axis=1)
+        A = np.stack(
+            [np.linalg.lstsq(base * sw[:, None], y[:, o] * sw, rcond=None)[0] for o in range(2)]
+        )
+        theta = np.zeros(self.n_params)
+        theta[-6:] = A.ravel()
+        # Linearised in (k, p, δA) around k = p = 0, centre fixed.
+        J = self.jacobian(theta)[:, 2:]
+        step = np.linalg.lstsq(J, -self.residuals(theta), rcond=None)[0]
+        theta[2:] += step
+        return theta
+
+
+def fit_radial_map(
+    inputs: FloatArray,
+    outputs: FloatArray,
+    weights: FloatArray,
+    terms: int,
+    tangential: bool,
+    *,
+    what: str = "radial",
+) -> RadialFit:
+    """Weighted least-squares Brown–Conrady fit of ``outputs ≈ R(inputs)``.
+
+    Raises
+    ------
+    EstimationError
+        Too few nodes for the parameters, a rank-deficient problem, no convergence,
+        or a distortion centre outside the measured area.
+    """
+    if not MIN_TERMS <= terms <= MAX_TERMS:
+        raise ParameterError(
+            f"radial_terms must be between {MIN_TERMS} and {MAX_TERMS}, got {terms}",
+            "radial_terms",
+        )
+    prob = _Problem(inputs, outputs, weights, terms, tangential)
+    n, n_params = inputs.shape[0], prob.n_params
+    if n < n_params:
+        raise EstimationError(
+            f"{what}: fewer usable nodes ({n}) than parameters ({n_params}) of a radial "
+            f"model with {terms} radial terms{' and tangential terms' if tangential else ''}",
+            "radial_terms",
+        )
+    if not prob.scale > 0:
+        raise EstimationError(f"{what}: the nodes span no area", "measured")
+    sol = scipy.optimize.least_squares(
+        prob.residuals,
+        prob.start(),
+        jac=prob.jacobian,
+        method="lm",
+        x_scale="jac",
+        xtol=1e-12,
+        ftol=1e-12,
+        gtol=1e-12,
+        max_nfev=MAX_EVALUATIONS,
+    )
+    if sol.status <= 0 or not np.isfinite(sol.x).all():
+        raise EstimationError(
+            f"{what}: the nonlinear least squares did not converge in {sol.nfev} "
+            f"evaluations (RMS residual {np.sqrt(np.mean(sol.fun**2)) * prob.os:.3g}); the "
+            "distortion is not a lens distortion, use poly or combined",
+            "method",
+        )
+    theta = sol.x
+    J = sol.jac
+    norms = np.linalg.norm(J, axis=0)
+    sv = scipy.linalg.svdvals(J / np.where(norms > 0, norms, 1.0))
+    rank = int(np.sum(sv > sv[0] * max(J.shape) * np.finfo(float).eps))
+    if rank < n_params:
+        raise EstimationError(
+            f"{what}: the {n} usable nodes determine only {rank} of the {n_params} "
+            "parameters of the radial model",
+            "radial_terms",
+        )
+    c, k, p, A = prob.unpack(theta)
+    center = prob.c0 + prob.scale * c
+    if np.any(center < prob.lo) or np.any(center > prob.hi):
+        raise EstimationError(
+            f"{what}: the fitted distortion centre ({center[0]:.6g}, {center[1]:.6g}) lies "
+            f"outside the measured area [{prob.lo[0]:.6g}, {prob.hi[0]:.6g}] × "
+            f"[{prob.lo[1]:.6g}, {prob.hi[1]:.6g}]: the distortion is too weak or not "
+            "radial enough to place a centre; use poly or combined",
+            "method",
+        )
+    # Back to physical units: output = oc + os · (A [1, g]); the map's d uses the
+    # fitted centre, which the normalised problem already does (d = d0 − c).
+    affine = A * prob.os
+    affine[:, 0] += prob.oc
+    rmap = RadialMap(
+        (float(center[0]), float(center[1])),
+        prob.scale,
+        tuple(float(v) for v in k),
+        (float(p[0]), float(p[1])) if tangential else None,
+        affine,
+    )
+    dof = 2 * n - n_params
+    sigma2 = float(np.sum(sol.fun**2)) / dof if dof > 0 else math.nan
+    cov = sigma2 * np.linalg.pinv(J.T @ J)
+    se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return RadialFit(
+        rmap,
+        _parameter_table(rmap, se, prob, terms, tangential),
+        {
+            "rank": rank,
+            "n_params": n_params,
+            "n_nodes": n,
+            "condition_equilibrated": float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf,
+            "evaluations": int(sol.nfev),
+            "rms_residual": float(np.sqrt(np.sum(sol.fun**2) / n)) * prob.os,
+        },
+    )
+
+
+def _parameter_table(
+    rmap: RadialMap, se: FloatArray, prob: _Problem, terms: int, tangential: bool
+) -> dict[str, Any]:
+    """Every parameter with its standard error, in physical units."""
+    names = ["center_x", "center_y", *[f"k{i + 1}" for i in range(terms)]]
+    values: list[float] = [*rmap.center, *rmap.radial]
+    factors = [prob.scale, prob.scale, *([1.0] * terms)]
+    if tangential:
+        assert rmap.tangential is not None
+        names += ["p1", "p2"]
+        values += list(rmap.tangential)
+        factors += [1.0, 1.0]
+    names += ["a0", "a1", "a2", "b0", "b1", "b2"]
+    values += rmap.affine.ravel().tolist()
+    factors += [prob.os] * 6
+    return {
+        name: {"value": float(v), "stderr": float(s * f)}
+        for name, v, s, f in zip(names, values, se, factors, strict=True)
+    }
+
+
+# --------------------------------------------------------------------------- model
+
+
+@dataclass(frozen=True, eq=False)
+class RadialModel(CalibrationModel):
+    """Forward and inverse Brown–Conrady maps fitted separately (SPEC 4.6)."""
+
+    method: ClassVar[str] = "radial"
+    lattice: Lattice
+    forward_map: RadialMap
+    inverse_map: RadialMap
+    domain_margin: float  # mm: largest forward residual at the outline nodes
+    inverse_mode: str = "fit"
+    fit_report: dict[str, Any] | None = None  # parameters with standard errors
+    _rect: FloatArray = field(init=False, repr=False)
+    _orient: float = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        rect = self.lattice.rect
+        freeze(rect)
+        object.__setattr__(self, "_rect", rect)
+        object.__setattr__(self, "_orient", self.forward_map.orientation())
+
+    @property
+    def _dom_tol(self) -> float:
+        return self.domain_margin + self.domain_tolerance
+
+    def _forward(self, pts: FloatArray) -> TransformResult:
+        out, ood = self.forward_map.eval_with_domain(pts, self._rect, self._dom_tol)
+        return TransformResult(out, ood, np.zeros(pts.shape[0], dtype=np.bool_))
+
+    def _inverse_fit(self, pts: FloatArray) -> TransformResult:
+        return TransformResult(
+            self.inverse_map(pts), self._inverse_domain(pts), np.zeros(pts.shape[0], np.bool_)
+        )
+
+    def _inverse_exact(self, pts: FloatArray) -> TransformResult:
+        out, bad = self.forward_map.solve(pts, self.inverse_map(pts), self._orient)
+        return TransformResult(out, self._inverse_domain(pts), bad)
+
+    def forward_point(self, u: float, v: float) -> tuple[float, float, bool]:
+        x, y = self.forward_map.eval_point(u, v)
+        r, tol = self._rect, self._dom_tol
+        inside = r[0] - tol <= x <= r[1] + tol and r[2] - tol <= y <= r[3] + tol
+        return x, y, bool(inside)
+
+    @property
+    def conditioning(self) -> dict[str, Any]:
+        report = self.fit_report or {}
+        return {d: report.get(d, {}).get("diagnostics") for d in ("forward", "inverse")}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "lattice": self.lattice.to_dict(),
+            "inverse_mode": self.inverse_mode,
+            "domain_margin": self.domain_margin,
+            "forward": self.forward_map.to_dict(),
+            "inverse": self.inverse_map.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RadialModel:
+        return cls(
+            Lattice.from_dict(d["lattice"]),
+            RadialMap.from_dict(d["forward"]),
+            RadialMap.from_dict(d["inverse"]),
+            float(d["domain_margin"]),
+            str(d["inverse_mode"]),
+        )
+
+
+def fit_radial(
+    data: NodeData, terms: int = 3, tangential: bool = True, inverse_mode: str = "fit"
+) -> RadialModel:
+    """Fit forward (measured → ideal) and inverse (ideal → measured) lens maps."""
+    U, X, w, _, _ = data.flat()
+    fwd = fit_radial_map(U, X, w, terms, tangential, what="radial forward")
+    inv = fit_radial_map(X, U, w, terms, tangential, what="radial inverse")
+    margin = outline_margin(data.lattice, data.valid, X, fwd.map(U))
+    report = {
+        "forward": {"parameters": fwd.parameters, "diagnostics": fwd.diagnostics},
+        "inverse": {"parameters": inv.parameters, "diagnostics": inv.diagnostics},
+    }
+    return RadialModel(data.lattice, fwd.map, inv.map, margin, inverse_mode, report)

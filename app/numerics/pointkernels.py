@@ -1,0 +1,238 @@
+"""Hand-written point kernels: the radial lens model and bicubic patch tables.
+
+Unlike the polynomial kernels (``_generated.py``, unrolled per degree by
+``kernelgen.py``) these have a fixed shape, so they are ordinary functions, compiled
+by ``kernels.py`` with the signatures in ``kernels.SIGNATURES`` and run as the same
+block workers (see ``kernels.py`` for the protocol and the argument conventions).
+
+Radial parameters ``rp`` (16,): ``cx, cy, 1/scale, k1, k2, k3, k4, p1, p2, a0, a1, a2,
+b0, b1, b2, 0`` — the distortion centre and normalising scale of the input, the
+radial and tangential coefficients, and the affine map to the output
+(``x = a0 + a1 gx + a2 gy``, ``y = b0 + b1 gx + b2 gy``). Unused radial terms are 0.
+
+Patch tables ``coef`` (ny − 1, nx − 1, 32): per cell and output o, the coefficients
+``coef[i, j, 16 o + a + 4 b]`` of ``s^a t^b`` in the cell's local coordinates (s, t)
+∈ [0, 1]²; the cell edges are the lattice indices ``idx_x``, ``idx_y`` (every
+``k``-th node). Points outside the table use the nearest edge cell's polynomial.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ._generated import BLOCK, _fetch_add
+
+
+@njit(inline="always", cache=True)
+def _distort(rp, u, v):  # pragma: no cover - compiled
+    """Normalised, distorted coordinates (gx, gy) of the input point (u, v)."""
+    dx = (u - rp[0]) * rp[2]
+    dy = (v - rp[1]) * rp[2]
+    r2 = dx * dx + dy * dy
+    f = 1.0 + r2 * (rp[3] + r2 * (rp[4] + r2 * (rp[5] + r2 * rp[6])))
+    gx = dx * f + 2.0 * rp[7] * dx * dy + rp[8] * (r2 + 2.0 * dx * dx)
+    gy = dy * f + rp[7] * (r2 + 2.0 * dy * dy) + 2.0 * rp[8] * dx * dy
+    return gx, gy
+
+
+@njit(inline="always", cache=True)
+def _radial(rp, u, v):  # pragma: no cover - compiled
+    gx, gy = _distort(rp, u, v)
+    return rp[9] + rp[10] * gx + rp[11] * gy, rp[12] + rp[13] * gx + rp[14] * gy
+
+
+@njit(inline="always", cache=True)
+def _radial_jacobian(rp, u, v):  # pragma: no cover - compiled
+    """∂(x, y)/∂(u, v) of the radial map: the affine part times ∂g/∂d over the scale."""
+    dx = (u - rp[0]) * rp[2]
+    dy = (v - rp[1]) * rp[2]
+    r2 = dx * dx + dy * dy
+    f = 1.0 + r2 * (rp[3] + r2 * (rp[4] + r2 * (rp[5] + r2 * rp[6])))
+    fp = rp[3] + r2 * (2.0 * rp[4] + r2 * (3.0 * rp[5] + r2 * 4.0 * rp[6]))
+    p1, p2 = rp[7], rp[8]
+    gxx = f + 2.0 * dx * dx * fp + 2.0 * p1 * dy + 6.0 * p2 * dx
+    gxy = 2.0 * dx * dy * fp + 2.0 * p1 * dx + 2.0 * p2 * dy
+    gyy = f + 2.0 * dy * dy * fp + 6.0 * p1 * dy + 2.0 * p2 * dx
+    s = rp[2]
+    j00 = (rp[10] * gxx + rp[11] * gxy) * s
+    j01 = (rp[10] * gxy + rp[11] * gyy) * s
+    j10 = (rp[13] * gxx + rp[14] * gxy) * s
+    j11 = (rp[13] * gxy + rp[14] * gyy) * s
+    return j00, j01, j10, j11
+
+
+def radial_eval(counter, n_blk, pts, rp, out):  # pragma: no cover - compiled
+    """out = R(pts)."""
+    pf = pts.reshape(2 * pts.shape[0])
+    of = out.reshape(2 * pts.shape[0])
+    n_pts = pts.shape[0]
+    blk = _fetch_add(counter, 0)
+    while 0 <= blk < n_blk:
+        lo = blk * BLOCK
+        m = min(BLOCK, n_pts - lo)
+        P = pf[2 * lo : 2 * (lo + m)]
+        Q = of[2 * lo : 2 * (lo + m)]
+        for n in range(m):
+            x, y = _radial(rp, P[2 * n], P[2 * n + 1])
+            Q[2 * n] = x
+            Q[2 * n + 1] = y
+        _fetch_add(counter, 1)
+        blk = _fetch_add(counter, 0)
+
+
+def radial_eval_rect(counter, n_blk, pts, rp, rect, tol, out, ood):  # pragma: no cover - compiled
+    """out = R(pts); ood where the image leaves ``rect`` widened by ``tol``."""
+    x0 = rect[0] - tol
+    x1 = rect[1] + tol
+    y0 = rect[2] - tol
+    y1 = rect[3] + tol
+    pf = pts.reshape(2 * pts.shape[0])
+    of = out.reshape(2 * pts.shape[0])
+    n_pts = pts.shape[0]
+    blk = _fetch_add(counter, 0)
+    while 0 <= blk < n_blk:
+        lo = blk * BLOCK
+        m = min(BLOCK, n_pts - lo)
+        P = pf[2 * lo : 2 * (lo + m)]
+        Q = of[2 * lo : 2 * (lo + m)]
+        D = ood[lo : lo + m]
+        for n in range(m):
+            x, y = _radial(rp, P[2 * n], P[2 * n + 1])
+            Q[2 * n] = x
+            Q[2 * n + 1] = y
+            D[n] = not ((x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1))
+        _fetch_add(counter, 1)
+        blk = _fetch_add(counter, 0)
+
+
+def radial_newton(
+    counter, n_blk, targets, start, rp, orient, tol, maxit, out, bad
+):  # pragma: no cover - compiled
+    """Solve R(u) = target by Newton from ``start``; ``bad`` where it fails or folds.
+
+    A step is accepted while the Jacobian keeps the orientation ``orient`` (the sign
+    of det J at the centre); the iteration stops when the step is below ``tol``
+    (input units) and fails after ``maxit`` steps.
+    """
+    tf = targets.reshape(2 * targets.shape[0])
+    sf = start.reshape(2 * targets.shape[0])
+    of = out.reshape(2 * targets.shape[0])
+    n_pts = targets.shape[0]
+    blk = _fetch_add(counter, 0)
+    while 0 <= blk < n_blk:
+        lo = blk * BLOCK
+        m = min(BLOCK, n_pts - lo)
+        for n in range(lo, lo + m):
+            tx = tf[2 * n]
+            ty = tf[2 * n + 1]
+            u = sf[2 * n]
+            v = sf[2 * n + 1]
+            ok = False
+            for _ in range(maxit):
+                x, y = _radial(rp, u, v)
+                j00, j01, j10, j11 = _radial_jacobian(rp, u, v)
+                det = j00 * j11 - j01 * j10
+                if not det * orient > 0.0:
+                    break
+                rx = tx - x
+                ry = ty - y
+                du = (j11 * rx - j01 * ry) / det
+                dv = (j00 * ry - j10 * rx) / det
+                u += du
+                v += dv
+                if abs(du) <= tol and abs(dv) <= tol:
+                    ok = True
+                    break
+            if ok:
+                of[2 * n] = u
+                of[2 * n + 1] = v
+            else:
+                of[2 * n] = np.nan
+                of[2 * n + 1] = np.nan
+            bad[n] = not ok
+        _fetch_add(counter, 1)
+        blk = _fetch_add(counter, 0)
+
+
+@njit(inline="always", cache=True)
+def _patch(lat, idx_x, idx_y, k, coef, x, y):  # pragma: no cover - compiled
+    """The table's two outputs at the ideal-plane point (x, y)."""
+    fx = (x - lat[0]) * lat[2]
+    fy = (y - lat[1]) * lat[3]
+    cx = int(min(idx_x.shape[0] - 2.0, max(0.0, np.floor(fx / k))))
+    cy = int(min(idx_y.shape[0] - 2.0, max(0.0, np.floor(fy / k))))
+    s = (fx - idx_x[cx]) / (idx_x[cx + 1] - idx_x[cx])
+    t = (fy - idx_y[cy]) / (idx_y[cy + 1] - idx_y[cy])
+    c = coef[cy, cx]
+    r0 = ((c[3] * s + c[2]) * s + c[1]) * s + c[0]
+    r1 = ((c[7] * s + c[6]) * s + c[5]) * s + c[4]
+    r2 = ((c[11] * s + c[10]) * s + c[9]) * s + c[8]
+    r3 = ((c[15] * s + c[14]) * s + c[13]) * s + c[12]
+    q0 = ((c[19] * s + c[18]) * s + c[17]) * s + c[16]
+    q1 = ((c[23] * s + c[22]) * s + c[21]) * s + c[20]
+    q2 = ((c[27] * s + c[26]) * s + c[25]) * s + c[24]
+    q3 = ((c[31] * s + c[30]) * s + c[29]) * s + c[28]
+    return ((r3 * t + r2) * t + r1) * t + r0, ((q3 * t + q2) * t + q1) * t + q0
+
+
+def patch_add(counter, n_blk, pts, lat, idx_x, idx_y, k, coef, out):  # pragma: no cover - compiled
+    """out += T(pts) for a patch table T on the ideal lattice."""
+    pf = pts.reshape(2 * pts.shape[0])
+    of = out.reshape(2 * pts.shape[0])
+    n_pts = pts.shape[0]
+    blk = _fetch_add(counter, 0)
+    while 0 <= blk < n_blk:
+        lo = blk * BLOCK
+        for n in range(lo, lo + min(BLOCK, n_pts - lo)):
+            dx, dy = _patch(lat, idx_x, idx_y, k, coef, pf[2 * n], pf[2 * n + 1])
+            of[2 * n] += dx
+            of[2 * n + 1] += dy
+        _fetch_add(counter, 1)
+        blk = _fetch_add(counter, 0)
+
+
+def patch_fixed_point(
+    counter, n_blk, base, lat, idx_x, idx_y, k, coef, rect, tol, ftol, maxit, out, ood, bad
+):  # pragma: no cover - compiled
+    """Solve x = base + T(x) by fixed-point iteration from x = base.
+
+    ``bad`` where the step is still above ``ftol`` (mm) after ``maxit`` steps (those
+    rows are NaN); ``ood`` where the solution leaves ``rect`` widened by ``tol``.
+    """
+    x0 = rect[0] - tol
+    x1 = rect[1] + tol
+    y0 = rect[2] - tol
+    y1 = rect[3] + tol
+    bf = base.reshape(2 * base.shape[0])
+    of = out.reshape(2 * base.shape[0])
+    n_pts = base.shape[0]
+    blk = _fetch_add(counter, 0)
+    while 0 <= blk < n_blk:
+        lo = blk * BLOCK
+        for n in range(lo, lo + min(BLOCK, n_pts - lo)):
+            bx = bf[2 * n]
+            by = bf[2 * n + 1]
+            x = bx
+            y = by
+            ok = False
+            for _ in range(maxit):
+                dx, dy = _patch(lat, idx_x, idx_y, k, coef, x, y)
+                nx = bx + dx
+                ny = by + dy
+                step = max(abs(nx - x), abs(ny - y))
+                x = nx
+                y = ny
+                if step <= ftol:
+                    ok = True
+                    break
+            if ok:
+                of[2 * n] = x
+                of[2 * n + 1] = y
+            else:
+                of[2 * n] = np.nan
+                of[2 * n + 1] = np.nan
+            bad[n] = not ok
+            ood[n] = not ((x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1))
+        _fetch_add(counter, 1)
+        blk = _fetch_add(counter, 0)
