@@ -11,6 +11,7 @@ $(BIN)/python:
 
 install: $(BIN)/python          ## create .venv, install the service with its dev tools, compile the kernels
 	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e ./clients/python
 	$(BIN)/python -m app warm
 
 demo: install                   ## a running service on 127.0.0.1:8000 with a simulated device
@@ -20,14 +21,14 @@ serve: install                  ## the service alone
 	$(BIN)/python -m app serve
 
 test: install                   ## the whole test suite (ruff, mypy, then pytest)
-	$(BIN)/ruff check app tests bench
-	$(BIN)/ruff format --check app tests bench
+	$(BIN)/ruff check app tests bench clients
+	$(BIN)/ruff format --check app tests bench clients
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 lint: install
-	$(BIN)/ruff check app tests bench
-	$(BIN)/ruff format --check app tests bench
+	$(BIN)/ruff check app tests bench clients
+	$(BIN)/ruff format --check app tests bench clients
 	$(BIN)/mypy
 
 bench: install                  ## print the benchmark tables (core, HTTP service, history browser)

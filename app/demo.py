@@ -6,9 +6,12 @@ would see; then prints curl commands that work against ``serve`` on host:port.
 
 from __future__ import annotations
 
+import asyncio
 import shlex
+from typing import Any
 
-from fastapi.testclient import TestClient
+import httpx
+from fastapi import FastAPI
 
 from app.auth import service as auth
 from app.core.config import Settings
@@ -34,6 +37,40 @@ def _create_keys(settings: Settings) -> dict[str, str]:
     return secrets
 
 
+class _InProcessClient:
+    """Synchronous requests to the ASGI app in this process, lifespan included.
+
+    httpx's own ASGI transport on a private event loop: Starlette's test client now
+    warns that its httpx support is deprecated, and the demo needs nothing else from it.
+    """
+
+    def __init__(self, app: FastAPI) -> None:
+        self.app = app
+        self.loop = asyncio.new_event_loop()
+        self.client = httpx.AsyncClient(
+            transport=httpx.ASGITransport(app=app), base_url="http://demo", timeout=600
+        )
+        self._lifespan: Any = None
+
+    def __enter__(self) -> _InProcessClient:
+        self._lifespan = self.app.router.lifespan_context(self.app)
+        self.loop.run_until_complete(self._lifespan.__aenter__())
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            self.loop.run_until_complete(self.client.aclose())
+            self.loop.run_until_complete(self._lifespan.__aexit__(None, None, None))
+        finally:
+            self.loop.close()
+
+    def get(self, url: str, **kwargs: Any) -> httpx.Response:
+        return self.loop.run_until_complete(self.client.get(url, **kwargs))
+
+    def post(self, url: str, **kwargs: Any) -> httpx.Response:
+        return self.loop.run_until_complete(self.client.post(url, **kwargs))
+
+
 def run_demo(settings: Settings, host: str = "127.0.0.1", port: int = 8000) -> None:
     secrets = _create_keys(settings)
     app_settings = settings.model_copy(
@@ -43,7 +80,7 @@ def run_demo(settings: Settings, host: str = "127.0.0.1", port: int = 8000) -> N
     operator = {"Authorization": f"Bearer {secrets['operator']}"}
     plate = Plate(25, 39, 5.0, 5.0)
     measurement = simulate_plate(plate, repetitions=5, noise_um=1.0, seed=1).measurement
-    with TestClient(create_app(app_settings), raise_server_exceptions=True) as client:
+    with _InProcessClient(create_app(app_settings)) as client:
         if client.get(f"/v1/devices/{DEVICE_ID}", headers=admin).status_code == 404:
             client.post(
                 "/v1/devices",

@@ -1,0 +1,118 @@
+"""calib_client.load_model against the service's own numerical core, method by method.
+
+The client never imports ``app``; this test does, to fit models with the core, export
+them as the service does (``dump_model``, through JSON) and compare every output.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from typing import Any
+
+import numpy as np
+import pytest
+from calib_client import ModelFormatError, OutOfDomainError, load_model
+from numpy.testing import assert_array_equal
+
+from app.numerics.fit import fit
+from app.numerics.params import FitParams
+from app.numerics.plate import Plate
+from app.numerics.serialize import dump_model
+from app.numerics.simulate import simulate_plate
+
+SIM = simulate_plate(Plate(13, 17, 5.0, 5.0), repetitions=2, seed=3, missing_corner=True)
+RNG = np.random.default_rng(0)
+_U = np.asarray(SIM.measurement.mean).reshape(-1, 2)
+_U = _U[np.isfinite(_U).all(axis=1)]
+_LO, _HI = _U.min(axis=0), _U.max(axis=0)
+#: Device readings over the field and 20 % beyond it, and far outside (Newton's trouble).
+UV = np.vstack(
+    [
+        RNG.uniform(_LO - 0.2 * (_HI - _LO), _HI + 0.2 * (_HI - _LO), (20_000, 2)),
+        RNG.uniform(_LO - 3 * (_HI - _LO), _HI + 3 * (_HI - _LO), (500, 2)),
+    ]
+)
+#: Plate positions over the plate (40 × 30 mm half-sizes) and beyond.
+XY = np.vstack([RNG.uniform(-48, 48, (20_000, 2)), RNG.uniform(-200, 200, (500, 2))])
+
+CASES: list[dict[str, Any]] = [
+    *(
+        {"method": "poly", "degree": d, "basis": b}
+        for b in ("monomial", "chebyshev", "legendre", "orthogonal")
+        for d in (1, 3, 5)
+    ),
+    {"method": "interp"},
+    {"method": "combined", "degree": 3},
+    {"method": "combined", "degree": 2, "residual_step": 3},
+    {"method": "combined", "degree": 3, "residual_values": "nodes", "basis": "chebyshev"},
+]
+
+
+def exported(params: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+    model = fit(SIM.measurement, FitParams(**params)).model
+    return model, json.loads(json.dumps(dump_model(model)))
+
+
+def same(service: Any, offline: Any) -> None:
+    a, b = service.points, offline.points
+    assert_array_equal(np.isnan(a), np.isnan(b))
+    finite = np.isfinite(a)
+    assert np.abs(a[finite] - b[finite]).max() <= 1e-9  # device units, or mm forward
+    assert_array_equal(np.flatnonzero(service.out_of_domain), offline.out_of_domain)
+    assert_array_equal(np.flatnonzero(service.not_converged), offline.not_converged)
+
+
+@pytest.mark.parametrize("params", CASES, ids=lambda p: "-".join(map(str, p.values())))
+@pytest.mark.parametrize("policy", ["flag", "nan"])
+def test_forward_and_both_inverses_equal_the_core(params: dict[str, Any], policy: str) -> None:
+    model, document = exported(params)
+    offline = load_model(document)
+    assert offline.method == params["method"]
+    same(model.forward(UV, extrapolation=policy), offline.forward(UV, extrapolation=policy))
+    for exact in (False, True):
+        same(
+            model.inverse(XY, extrapolation=policy, exact=exact),
+            offline.inverse(XY, extrapolation=policy, exact=exact),
+        )
+
+
+def test_exact_inverse_mode_is_the_default_when_the_model_says_so() -> None:
+    model, document = exported({"method": "combined", "degree": 3, "inverse": "exact"})
+    offline = load_model({"format": "calib-model/1", "version": 4, "model": document})
+    assert (offline.inverse_mode, offline.version) == ("exact", 4)
+    same(model.inverse(XY), offline.inverse(XY))
+    round_trip = offline.forward(offline.inverse(XY[:20_000]).points).points
+    inside = np.setdiff1d(np.arange(20_000), offline.inverse(XY[:20_000]).out_of_domain)
+    assert np.abs(round_trip[inside] - XY[inside]).max() < 1e-9
+
+
+def test_the_error_policy_and_bad_documents() -> None:
+    _, document = exported({"method": "poly", "degree": 3, "basis": "legendre"})
+    offline = load_model(document)
+    with pytest.raises(
+        OutOfDomainError, match=r"of 20500 points lie outside the calibrated domain"
+    ):
+        offline.forward(UV, extrapolation="error")
+    with pytest.raises(ModelFormatError, match="unknown model format 'calib-model/9'"):
+        load_model({**document, "format": "calib-model/9"})
+    with pytest.raises(ModelFormatError, match="unknown model method 'spline'"):
+        load_model({**document, "method": "spline"})
+    broken = json.loads(json.dumps(document))
+    broken["forward"]["coefficients"] = broken["forward"]["coefficients"][:-1]
+    with pytest.raises(ModelFormatError, match=r"forward.coefficients must have shape \(10, 2\)"):
+        load_model(broken)
+
+
+def test_the_client_imports_neither_the_service_nor_its_frameworks() -> None:
+    code = (
+        "import sys, calib_client, calib_client.models;"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
+        "{'app', 'fastapi', 'starlette', 'sqlalchemy', 'pydantic', 'scipy', 'numba'});"
+        "print(','.join(bad))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd="/"
+    )
+    assert out.stdout.strip() == ""
