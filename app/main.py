@@ -24,7 +24,7 @@ from app.core.errors import install_error_handlers
 from app.core.logging import configure_logging
 from app.core.middleware import BodyLimitMiddleware, ObservabilityMiddleware
 from app.core.migrate import check_schema, upgrade
-from app.core.openapi import PROBLEM_SCHEMA
+from app.core.openapi import PROBLEM_SCHEMA, hoist_defs, operation_id
 from app.core.revalidate import Revalidator
 from app.devices.router import router as devices_router
 from app.grids.router import router as grids_router
@@ -97,6 +97,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="1.0.0",
         description=DESCRIPTION,
         lifespan=lifespan,
+        generate_unique_id_function=operation_id,
     )
     app.state.settings = settings
     app.state.key_cache = KeyCache(settings.active_cache_seconds)
@@ -136,7 +137,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "bearer": {"type": "http", "scheme": "bearer"}
             }
             schema["security"] = [{"bearer": []}]
-            app.openapi_schema = schema
+            app.openapi_schema = hoist_defs(schema)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

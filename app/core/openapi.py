@@ -62,3 +62,43 @@ PROBLEM_SCHEMA: dict[str, Any] = {
     },
     "required": ["type", "title", "status", "detail"],
 }
+
+
+def operation_id(route: Any) -> str:
+    """A route's operationId: its endpoint's name (``upload_grid``, ``transform_forward``).
+
+    Short and stable, unlike FastAPI's default (the name, path and method joined), so
+    generated clients get method names a person would write; unique across the API
+    (``tests/clients/test_openapi.py`` pins the whole set).
+    """
+    return str(route.name)
+
+
+def hoist_defs(document: dict[str, Any]) -> dict[str, Any]:
+    """Move every nested ``$defs`` into ``components/schemas`` and point the refs there.
+
+    A schema embedded by hand (``openapi_extra`` with a pydantic ``model_json_schema()``)
+    brings its own ``$defs`` with refs ``#/$defs/Name``; in an OpenAPI document those
+    refs are resolved from the document's root, where there is no ``$defs``, so they
+    dangle and code generators drop the operation. Same-named definitions are pydantic
+    models, the same ones the components already hold.
+    """
+    components = document.setdefault("components", {}).setdefault("schemas", {})
+
+    def visit(node: Any) -> Any:
+        if isinstance(node, dict):
+            defs = node.pop("$defs", None)
+            if isinstance(defs, dict):
+                for name, schema in defs.items():
+                    components.setdefault(name, visit(schema))
+            for key, value in node.items():
+                if key == "$ref" and isinstance(value, str) and value.startswith("#/$defs/"):
+                    node[key] = "#/components/schemas/" + value.removeprefix("#/$defs/")
+                else:
+                    node[key] = visit(value)
+        elif isinstance(node, list):
+            return [visit(item) for item in node]
+        return node
+
+    visit(document)
+    return document
