@@ -15,56 +15,21 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from .errors import EstimationError
+from .crossval import CrossValidation, cross_validate
+from .errors import CalibrationError, EstimationError
 from .lattice import NodeData
-from .models import CalibrationModel, fit_combined, fit_grid, fit_polynomial, fit_radial
+from .methods import fit_model
+from .models import CalibrationModel
 from .params import FitParams
 from .plate import Measurement
-from .report import UM_PER_MM, accuracy_report, figures, summary_of
+from .poly import CONDITION_WARN
+from .report import accuracy_report, summary_of
+from .selection import select
+from .stability import linnik_test
 
-HELDOUT_SCHEME = "every other row and column held out (fit on rows and columns 0, 2, 4, …)"
-
-
-def fit_model(data: NodeData, params: FitParams) -> CalibrationModel:
-    """Fit the method named by ``params`` (never ``auto``) on node data."""
-    if params.method == "poly":
-        return fit_polynomial(data, params.degree, params.basis, params.inverse)
-    if params.method == "interp":
-        return fit_grid(data, params.inverse)
-    if params.method == "combined":
-        return fit_combined(
-            data,
-            params.degree,
-            params.basis,
-            params.residual_step,
-            params.residual_values,
-            params.inverse,
-            base=params.combined_base,
-            interpolant=params.residual_interpolant,
-            radial_terms=params.radial_terms,
-            tangential=params.tangential,
-        )
-    if params.method == "radial":
-        return fit_radial(data, params.radial_terms, params.tangential, params.inverse)
-    raise EstimationError(f"fit_model needs a concrete method, got {params.method!r}")
-
-
-def heldout_split(data: NodeData) -> tuple[NodeData, np.ndarray]:
-    """The fit sub-plate (even rows and columns) and the mask of held-out valid nodes."""
-    sub, kept = data.subset(2, 2)
-    return sub, data.valid & ~kept
-
-
-def heldout_figures(model: CalibrationModel, data: NodeData, heldout: np.ndarray) -> dict[str, Any]:
-    """Forward figures (µm) of a model at the held-out nodes of ``data``."""
-    rows, cols = np.nonzero(heldout)
-    U = data.measured[heldout]
-    X = data.lattice.nodes()[heldout]
-    res = (X - model.forward(U).points) * UM_PER_MM
-    return figures(res, rows, cols)
+__all__ = ["FitResult", "acceptance", "fit", "fit_model", "model_problems"]
 
 
 @dataclass(frozen=True)
@@ -103,16 +68,24 @@ def model_problems(model: CalibrationModel, report: dict[str, Any]) -> list[str]
 
 
 def acceptance(summary: dict[str, Any], params: FitParams) -> list[str]:
-    """Reasons to reject against the profile's thresholds (empty: accepted)."""
+    """Reasons to reject against the profile's thresholds (empty: accepted).
+
+    The thresholds judge the cross-validated figures where they exist: the fit-node
+    residuals of an interpolating method are zero whatever its accuracy.
+    """
     reasons: list[str] = []
     fwd = summary["forward"]
     if fwd["s_R"] is None:
         return ["no calibration node could be transformed: no figures to judge"]
-    if params.max_s_r_um is not None and fwd["s_R"] > params.max_s_r_um:
-        reasons.append(f"forward s_R {fwd['s_R']:.3f} µm exceeds max_s_r_um {params.max_s_r_um}")
-    if params.max_r_max_um is not None and fwd["R_max"] > params.max_r_max_um:
+    cv = fwd.get("s_R_cv") is not None
+    which = "cross-validated " if cv else ""
+    s_r = fwd["s_R_cv"] if cv else fwd["s_R"]
+    r_max = fwd["R_max_cv"] if cv else fwd["R_max"]
+    if params.max_s_r_um is not None and s_r > params.max_s_r_um:
+        reasons.append(f"{which}forward s_R {s_r:.3f} µm exceeds max_s_r_um {params.max_s_r_um}")
+    if params.max_r_max_um is not None and r_max > params.max_r_max_um:
         reasons.append(
-            f"forward R_max {fwd['R_max']:.3f} µm exceeds max_r_max_um {params.max_r_max_um}"
+            f"{which}forward R_max {r_max:.3f} µm exceeds max_r_max_um {params.max_r_max_um}"
         )
     return reasons
 
@@ -122,7 +95,7 @@ def fit(
 ) -> FitResult:
     """Fit, report and judge a calibration.
 
-    ``method="auto"`` is resolved first by the held-out selection (SPEC 4.5); the
+    ``method="auto"`` is resolved first by the cross-validated selection (SPEC 4.5); the
     returned ``params`` hold the concrete method and degree. ``stability`` is the
     plate's Linnik report if the caller already has it (``StabilityReport.to_dict()``
     at ``params.stability_p``); otherwise it is computed.
@@ -150,10 +123,9 @@ def _fit(
 ) -> FitResult:
     data = NodeData.of_measurement(measurement, params.weights)
     selection = None
+    cv: CrossValidation | CalibrationError | None = None
     if params.method == "auto":
-        from .selection import selection_table  # selection imports this module
-
-        selection = selection_table(measurement, params)
+        selection, cv = select(measurement, params)
         best = selection["best"]
         if best is None:
             raise EstimationError("auto: no candidate method could be fitted on this plate")
@@ -161,6 +133,11 @@ def _fit(
     t0 = time.perf_counter()
     model = fit_model(data, params)
     fit_time = time.perf_counter() - t0
+    if cv is None:
+        try:
+            cv = cross_validate(data, params)
+        except CalibrationError as exc:  # a fold without enough nodes for the method
+            cv = exc
 
     report: dict[str, Any] = {
         "plate": measurement.plate.to_dict(),
@@ -168,13 +145,14 @@ def _fit(
         "params": params.to_dict(),
         "nodes": _node_flags(model, data),
         **accuracy_report(model, data),
-        "heldout": _heldout(data, params),
+        "heldout": _heldout(cv),
         "fit_time_ms": fit_time * 1e3,
         "warnings": params.warnings + _conditioning_warnings(model),
     }
+    fit_report = getattr(model, "fit_report", None)
+    if fit_report is not None:
+        report["radial"] = fit_report
     if stability is None:
-        from .stability import linnik_test
-
         stability = linnik_test(measurement.samples, params.stability_p).to_dict()
     report["stability"] = stability
     if selection is not None:
@@ -184,19 +162,11 @@ def _fit(
     return FitResult(model, params, report, summary, not reasons, reasons)
 
 
-def _heldout(data: NodeData, params: FitParams) -> dict[str, Any] | None:
-    sub, heldout = heldout_split(data)
-    if not heldout.any():
-        return None
-    try:
-        model = fit_model(sub, params)
-    except EstimationError as exc:
-        return {"scheme": HELDOUT_SCHEME, "error": exc.message}
-    return {
-        "scheme": HELDOUT_SCHEME,
-        "fit_nodes": int(sub.valid.sum()),
-        "forward": heldout_figures(model, data, heldout),
-    }
+def _heldout(cv: CrossValidation | CalibrationError) -> dict[str, Any]:
+    """The cross-validated figures (the report's ``heldout`` section)."""
+    if isinstance(cv, CalibrationError):
+        return {"error": f"cross-validation: {cv.message}"}
+    return cv.to_dict()
 
 
 def _node_flags(model: CalibrationModel, data: NodeData) -> dict[str, Any]:
@@ -209,11 +179,11 @@ def _node_flags(model: CalibrationModel, data: NodeData) -> dict[str, Any]:
 
 
 def _conditioning_warnings(model: CalibrationModel) -> list[str]:
-    from .poly import CONDITION_WARN
-
     out = []
     for direction, cond in (model.conditioning or {}).items():
-        if cond and cond["condition_equilibrated"] > CONDITION_WARN:
+        # Polynomial designs only: a radial fit's parameters are correlated by nature
+        # (centre and tangential terms), which its standard errors show.
+        if cond and "n_terms" in cond and cond["condition_equilibrated"] > CONDITION_WARN:
             out.append(
                 f"{direction} fit is poorly conditioned (condition number "
                 f"{cond['condition_equilibrated']:.3g} > {CONDITION_WARN:g}): "

@@ -206,8 +206,19 @@ def accuracy_report(model: CalibrationModel, data: NodeData) -> dict[str, Any]:
 
 
 def summary_of(report: dict[str, Any]) -> dict[str, Any]:
+    """The headline figures: fit-node s_x … σ_R, and the cross-validated s_R and R_max
+    (``s_R_cv``, ``R_max_cv``; null where the cross-validation could not be made)."""
     keys = ("s_x", "s_y", "s_R", "R_max", "mean_R", "sigma_R")
-    return {d: {k: report[d]["figures"][k] for k in keys} for d in ("forward", "inverse")}
+    held = report.get("heldout") or {}
+    out = {}
+    for d in ("forward", "inverse"):
+        cv = held.get(d) or {}
+        out[d] = {
+            **{k: report[d]["figures"][k] for k in keys},
+            "s_R_cv": cv.get("s_R"),
+            "R_max_cv": cv.get("R_max"),
+        }
+    return out
 
 
 def drift(model_a: CalibrationModel, model_b: CalibrationModel) -> dict[str, Any]:

@@ -1,50 +1,129 @@
-"""Choosing the method by the held-out model (SPEC 4.5).
+"""Choosing the method by cross-validation at the plate's own density (SPEC 4.5).
 
-Every other row and column of the plate is dropped; each candidate is fitted on
-the remaining sub-plate and evaluated both on its own fit nodes and on the dropped
-ones. High degrees that chase the fit nodes but swing between them show up as a
-falling fit-node s_R with a rising held-out s_R. The best candidate has the lowest
-held-out s_R; candidates within :data:`TIE_FRACTION` of it count as tied and the
-cheapest of those wins (:func:`cost_rank`: polynomial by degree, then combined by
-degree, then interpolation — the order of their measured transform speeds), first
-listed among equals, so the choice is deterministic.
+Every candidate is fitted on the whole plate (its fit-node figures) and
+cross-validated (:mod:`.crossval`: each node held out once, by leave-one-out on
+small plates and 10 folds on large ones). The best candidate has the lowest
+cross-validated forward s_R. Another candidate counts as tied with it when their
+difference is within the cross-validation's own standard error — the paired
+difference of the per-node squared errors, whose mean must exceed its standard
+error for the best to count as better — and among tied candidates the simplest
+wins (:func:`complexity`: the number of fitted parameters, then the order listed),
+so the choice is deterministic and never rewards a flexible model for noise.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from .bases import n_terms
+from .crossval import CrossValidation, cross_validate, scheme
 from .errors import CalibrationError, ParameterError
-from .fit import HELDOUT_SCHEME, fit_model, heldout_figures, heldout_split
 from .lattice import NodeData
+from .methods import fit_model
 from .params import FitParams
 from .plate import Measurement
+from .report import UM_PER_MM, figures
 
-TIE_FRACTION = 0.02
 SPEED_POINTS = 100_000
-CANDIDATE_KEYS = ("method", "degree", "basis", "residual_step", "residual_values")
-
-
-def cost_rank(params: dict[str, Any]) -> tuple[int, int]:
-    """Evaluation cost order of a candidate: lower is faster (see bench/bench_core.py)."""
-    method = params["method"]
-    if method == "poly":
-        return (0, int(params["degree"]))
-    if method == "combined":
-        return (1, int(params["degree"]))
-    return (2, 0)
+MAX_CANDIDATES = 64
+CANDIDATE_KEYS = (
+    "method",
+    "degree",
+    "basis",
+    "residual_step",
+    "residual_values",
+    "radial_terms",
+    "tangential",
+    "combined_base",
+    "residual_interpolant",
+)
+TIE_RULE = (
+    "tied with the best when the mean paired difference of squared held-out errors "
+    "is within its standard error; the simplest tied candidate wins"
+)
 
 
 def default_candidates() -> list[dict[str, Any]]:
+    """poly 1–7; radial 1–4 terms with and without tangential terms; combined on
+    polynomials of degree 2–4 and on the radial model, each with a bilinear and a
+    spline residual; interpolation."""
+    combined = [
+        {"method": "combined", "combined_base": base, "degree": d, "residual_interpolant": ri}
+        for base, d in (("poly", 2), ("poly", 3), ("poly", 4), ("radial", 3))
+        for ri in ("spline", "bilinear")
+    ]
+    for c in combined:
+        if c["combined_base"] == "radial":
+            del c["degree"]
     return (
         [{"method": "poly", "degree": d} for d in range(1, 8)]
-        + [{"method": "combined", "degree": d} for d in (2, 3, 4)]
+        + [
+            {"method": "radial", "radial_terms": k, "tangential": t}
+            for t in (False, True)
+            for k in range(1, 5)
+        ]
+        + combined
         + [{"method": "interp"}]
     )
+
+
+def complexity(p: FitParams, n_nodes: int) -> int:
+    """Fitted parameters of a candidate (both outputs), the tie-break: fewer is simpler."""
+    radial = 2 + p.radial_terms + (2 if p.tangential else 0) + 6
+    if p.method == "poly":
+        return 2 * n_terms(p.degree)
+    if p.method == "radial":
+        return radial
+    if p.method == "combined":
+        base = radial if p.combined_base == "radial" else 2 * n_terms(p.degree)
+        # A spline smooths (fewer effective parameters than values); a table does not.
+        table = n_nodes if p.residual_interpolant == "spline" else 2 * n_nodes
+        return base + table // (p.residual_step**2)
+    return 2 * n_nodes + 1
+
+
+def label(p: FitParams) -> str:
+    if p.method == "interp":
+        return "interp"
+    if p.method == "radial":
+        return f"radial {p.radial_terms} terms{' + tangential' if p.tangential else ''}"
+    if p.method == "combined":
+        base = (
+            f"radial {p.radial_terms}{'+t' if p.tangential else ''}"
+            if p.combined_base == "radial"
+            else f"degree {p.degree}"
+        )
+        if p.residual_interpolant == "spline":
+            return f"combined {base} + spline"
+        return f"combined {base} (k={p.residual_step}, {p.residual_values})"
+    return f"poly degree {p.degree}"
+
+
+def concrete(p: FitParams) -> dict[str, Any]:
+    """The parameters that define a candidate, and only those."""
+    if p.method == "interp":
+        return {"method": "interp"}
+    if p.method == "poly":
+        return {"method": "poly", "degree": p.degree, "basis": p.basis}
+    if p.method == "radial":
+        return {"method": "radial", "radial_terms": p.radial_terms, "tangential": p.tangential}
+    out: dict[str, Any] = {
+        "method": "combined",
+        "combined_base": p.combined_base,
+        "residual_interpolant": p.residual_interpolant,
+    }
+    if p.combined_base == "radial":
+        out.update(radial_terms=p.radial_terms, tangential=p.tangential)
+    else:
+        out.update(degree=p.degree, basis=p.basis)
+    if p.residual_interpolant == "bilinear":
+        out.update(residual_step=p.residual_step, residual_values=p.residual_values)
+    return out
 
 
 def _speed(model: Any, U: np.ndarray) -> float:
@@ -60,35 +139,32 @@ def _speed(model: Any, U: np.ndarray) -> float:
     return SPEED_POINTS / best
 
 
-def _label(p: FitParams) -> str:
-    if p.method == "interp":
-        return "interp"
-    if p.method == "combined":
-        return f"combined degree {p.degree} (k={p.residual_step}, {p.residual_values})"
-    return f"poly degree {p.degree}"
-
-
 def selection_table(
     measurement: Measurement, params: FitParams, candidates: list[dict[str, Any]] | None = None
 ) -> dict[str, Any]:
-    """The held-out table: per candidate, figures on fit and held-out nodes, and speed.
+    """The selection table: per candidate, fit-node and cross-validated figures, speed.
 
     ``candidates`` are partial parameter sets over ``params`` (e.g. ``{"method":
-    "poly", "degree": 3}``); the default spans poly 1–7, combined 2–4 and interp.
+    "poly", "degree": 3}``); the default is :func:`default_candidates`.
     """
+    return select(measurement, params, candidates)[0]
+
+
+def select(
+    measurement: Measurement, params: FitParams, candidates: list[dict[str, Any]] | None = None
+) -> tuple[dict[str, Any], CrossValidation | None]:
+    """The selection table and the best candidate's cross-validation (None: no best)."""
     with threadpool_limits(limits=1, user_api="blas"):
         return _selection(measurement, params, candidates)
 
 
-def _selection(
-    measurement: Measurement, params: FitParams, candidates: list[dict[str, Any]] | None
-) -> dict[str, Any]:
-    data = NodeData.of_measurement(measurement, params.weights)
-    sub, heldout = heldout_split(data)
-    if not heldout.any():
-        raise ParameterError("selection: the plate is too small to hold out nodes", "grid_id")
-    rows_out = []
-    for i, cand in enumerate(candidates if candidates is not None else default_candidates()):
+def _check(candidates: list[Any]) -> None:
+    if len(candidates) > MAX_CANDIDATES:
+        raise ParameterError(
+            f"candidates: at most {MAX_CANDIDATES} candidates, got {len(candidates)}",
+            "candidates",
+        )
+    for i, cand in enumerate(candidates):
         if not isinstance(cand, dict):
             raise ParameterError(f"candidates[{i}] must be an object", f"candidates[{i}]")
         unknown = set(cand) - set(CANDIDATE_KEYS)
@@ -102,51 +178,81 @@ def _selection(
             raise ParameterError(
                 f"candidates[{i}]: method 'auto' is not a candidate", f"candidates[{i}].method"
             )
-        p = params.replace(**cand)
-        rows_out.append({**_evaluate(p, cand, data, sub, heldout), "index": i})
-    ok = [r for r in rows_out if r["error"] is None]
-    best = None
-    if ok:
-        lowest = min(r["heldout"]["s_R"] for r in ok)
-        tied = [r for r in ok if r["heldout"]["s_R"] <= lowest * (1 + TIE_FRACTION)]
-        # Ties go to the cheaper method by a fixed cost order, not by the measured
-        # speed: a wall-clock race would make the same request pick different methods.
-        best = min(tied, key=lambda r: (cost_rank(r["params"]), r["index"]))
-    return {
-        "scheme": HELDOUT_SCHEME,
-        "fit_nodes": int(sub.valid.sum()),
-        "heldout_nodes": int(heldout.sum()),
+
+
+def _selection(
+    measurement: Measurement, params: FitParams, candidates: list[dict[str, Any]] | None
+) -> tuple[dict[str, Any], CrossValidation | None]:
+    cands = candidates if candidates is not None else default_candidates()
+    _check(cands)
+    data = NodeData.of_measurement(measurement, params.weights)
+    n = int(data.valid.sum())
+    resolved = [params.replace(**cand) for cand in cands]  # validates every field
+    rows_out, cvs = [], []
+    for i, p in enumerate(resolved):
+        row, cv = _evaluate(p, data)
+        rows_out.append({**row, "index": i, "complexity": complexity(p, n)})
+        cvs.append(cv)
+    best = _best(rows_out, cvs)
+    table = {
+        "scheme": scheme(n),
+        "nodes": n,
         "unit": "um",
-        "tie_fraction": TIE_FRACTION,
+        "tie_rule": TIE_RULE,
         "candidates": rows_out,
-        "best": None if best is None else {"label": best["label"], "params": best["params"]},
+        "best": None
+        if best is None
+        else {"label": rows_out[best]["label"], "params": rows_out[best]["params"]},
     }
+    return table, None if best is None else cvs[best]
 
 
-def _evaluate(
-    p: FitParams, cand: dict[str, Any], data: NodeData, sub: NodeData, heldout: np.ndarray
-) -> dict[str, Any]:
-    concrete = {k: getattr(p, k) for k in CANDIDATE_KEYS}
-    if p.method == "interp":
-        concrete = {"method": "interp"}
-    elif p.method == "poly":
-        concrete = {"method": "poly", "degree": p.degree, "basis": p.basis}
-    row: dict[str, Any] = {"label": _label(p), "params": concrete, "error": None}
+def _best(rows: list[dict[str, Any]], cvs: list[CrossValidation | None]) -> int | None:
+    ok = [i for i, cv in enumerate(cvs) if cv is not None and _finite_cv(rows[i])]
+    if not ok:
+        return None
+    lowest = min(ok, key=lambda i: (rows[i]["cv"]["forward"]["s_R"], i))
+    best_sq = cvs[lowest].squared_forward  # type: ignore[union-attr]
+    tied = []
+    for i in ok:
+        d = cvs[i].squared_forward - best_sq  # type: ignore[union-attr]
+        tie = i == lowest or (
+            np.isfinite(d).all()
+            and d.size > 1
+            and float(d.mean()) <= float(d.std(ddof=1)) / math.sqrt(d.size)
+        )
+        rows[i]["tied_with_best"] = bool(tie)
+        if tie:
+            tied.append(i)
+    return min(tied, key=lambda i: (rows[i]["complexity"], i))
+
+
+def _finite_cv(row: dict[str, Any]) -> bool:
+    s = row["cv"]["forward"]["s_R"]
+    return s is not None and math.isfinite(s) and row["cv"]["forward"]["n_not_converged"] == 0
+
+
+def _evaluate(p: FitParams, data: NodeData) -> tuple[dict[str, Any], CrossValidation | None]:
+    row: dict[str, Any] = {"label": label(p), "params": concrete(p), "error": None}
     try:
         t0 = time.perf_counter()
-        model = fit_model(sub, p)
+        model = fit_model(data, p)
         row["fit_time_ms"] = (time.perf_counter() - t0) * 1e3
+        cv = cross_validate(data, p)
     except CalibrationError as exc:
-        row.update(error=exc.message, fit=None, heldout=None, points_per_s=None, fit_time_ms=None)
-        return row
-    fit_mask = sub.valid
-    rows, cols = np.nonzero(fit_mask)
-    # Report fit-node indices in the full plate's numbering.
-    full_rows, full_cols = rows * 2, cols * 2
-    from .report import UM_PER_MM, figures
-
-    res = sub.lattice.nodes()[fit_mask] - model.forward(sub.measured[fit_mask]).points
-    row["fit"] = figures(res * UM_PER_MM, full_rows, full_cols)
-    row["heldout"] = heldout_figures(model, data, heldout)
-    row["points_per_s"] = _speed(model, sub.measured[fit_mask])
-    return row
+        row.update(
+            error=exc.message,
+            fit=None,
+            cv=None,
+            heldout=None,
+            points_per_s=None,
+            fit_time_ms=None,
+            tied_with_best=False,
+        )
+        return row, None
+    U, X, _, rows, cols = data.flat()
+    row["fit"] = figures((X - model.forward(U).points) * UM_PER_MM, rows, cols)
+    row["cv"] = cv.to_dict()
+    row["heldout"] = row["cv"]["forward"]  # the 0.1 name of the held-out figures
+    row["points_per_s"] = _speed(model, U)
+    return row, cv

@@ -47,8 +47,11 @@ def test_thresholds_reject(scanner) -> None:
         scanner.measurement, FitParams(method="poly", degree=1, max_s_r_um=0.5, max_r_max_um=1.0)
     )
     assert not bad.accepted
-    s_r = bad.summary["forward"]["s_R"]
-    assert bad.rejection_reasons[0] == f"forward s_R {s_r:.3f} µm exceeds max_s_r_um 0.5"
+    s_r = bad.summary["forward"]["s_R_cv"]  # thresholds judge the cross-validated figure
+    assert s_r > bad.summary["forward"]["s_R"]
+    assert bad.rejection_reasons[0] == (
+        f"cross-validated forward s_R {s_r:.3f} µm exceeds max_s_r_um 0.5"
+    )
     assert bad.rejection_reasons[1].endswith("exceeds max_r_max_um 1.0")
 
 

@@ -82,7 +82,9 @@ def test_report_has_every_section(scanner) -> None:
     ):
         assert key in rep, key
     assert rep["round_trip"]["inverse_forward"]["max"] < 1e-6
-    assert rep["heldout"]["forward"]["n"] == int((node_data(scanner).valid & ~_kept(scanner)).sum())
+    # every valid node is held out once (10 folds on this plate)
+    assert rep["heldout"]["forward"]["n"] == int(node_data(scanner).valid.sum())
+    assert rep["heldout"]["scheme"].startswith("10-fold over the")
     assert rep["conditioning"]["forward"]["rank"] == 10
     assert rep["fit_time_ms"] > 0
 

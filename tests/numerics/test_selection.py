@@ -65,12 +65,15 @@ def test_interpolation_on_a_coarse_plate_is_clearly_worse_than_twice_as_dense() 
 
 
 def test_high_degrees_fit_the_nodes_better_but_the_gaps_worse() -> None:
-    plate = Plate(15, 15, 10.0, 10.0)  # the fit sub-plate has 8 × 8 nodes
+    plate = Plate(8, 8, 10.0, 10.0)  # 64 nodes: leave-one-out; degree 7 has 36 terms
     sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate), noise_um=1.0, seed=3)
     cands = [{"method": "poly", "degree": d} for d in range(1, 8)]
     table = selection_table(sim.measurement, FitParams(), cands)
     fit_sr = [r["fit"]["s_R"] for r in table["candidates"]]
-    held_sr = [r["heldout"]["s_R"] for r in table["candidates"]]
+    held_sr = [r["cv"]["forward"]["s_R"] for r in table["candidates"]]
+    assert [r["heldout"] for r in table["candidates"]] == [
+        r["cv"]["forward"] for r in table["candidates"]
+    ]
     assert all(b <= a * (1 + 1e-9) for a, b in itertools.pairwise(fit_sr))
     best = int(np.argmin(held_sr))
     assert best < 6  # held-out error has a minimum below degree 7...
@@ -80,18 +83,26 @@ def test_high_degrees_fit_the_nodes_better_but_the_gaps_worse() -> None:
 
 def test_table_reports_every_figure_and_the_best(bump_device) -> None:
     table = selection_table(bump_device.measurement, FitParams())
-    assert table["fit_nodes"] == 11 * 11
-    assert table["heldout_nodes"] == 21 * 21 - 11 * 11
+    assert table["nodes"] == 21 * 21
+    assert table["scheme"] == "10-fold over the 441 valid nodes (random folds, seed 0)"
     labels = [r["label"] for r in table["candidates"]]
     assert labels[:7] == [f"poly degree {d}" for d in range(1, 8)] and labels[-1] == "interp"
+    assert "radial 3 terms + tangential" in labels
+    assert "combined radial 3+t + spline" in labels and "combined degree 3 + spline" in labels
     for row in table["candidates"]:
-        assert row["error"] is None
+        if row["error"] is not None:
+            # a scanner's distortion has no radial centre: the lens model may refuse it
+            assert row["params"]["method"] == "radial" or row["params"]["combined_base"] == "radial"
+            assert row["error"].startswith(("radial", "combined forward radial")), row["error"]
+            continue
         for side in ("fit", "heldout"):
             assert set(row[side]) >= {"s_x", "s_y", "s_R", "R_max", "R_max_at", "mean_R", "sigma_R"}
         assert row["points_per_s"] > 1e5
-    lowest = min(r["heldout"]["s_R"] for r in table["candidates"])
     best = next(r for r in table["candidates"] if r["label"] == table["best"]["label"])
-    assert best["heldout"]["s_R"] <= lowest * 1.02
+    assert best["tied_with_best"] and best["error"] is None
+    # the simplest of the candidates tied with the lowest cross-validated s_R
+    tied = [r for r in table["candidates"] if r["error"] is None and r["tied_with_best"]]
+    assert best["complexity"] == min(r["complexity"] for r in tied)
 
 
 def test_selection_is_deterministic(bump_device) -> None:
@@ -115,7 +126,7 @@ def test_auto_fits_the_selected_method(bump_device) -> None:
 
 
 def test_unsupported_candidates_are_reported_not_fatal() -> None:
-    plate = Plate(9, 9, 10.0, 10.0)  # sub-plate 5 × 5: degree ≥ 5 impossible
+    plate = Plate(5, 9, 10.0, 10.0)  # 5 rows: degree ≥ 5 impossible
     sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate), seed=0)
     table = selection_table(sim.measurement, FitParams(), [{"method": "poly", "degree": 5}])
     row = table["candidates"][0]
@@ -133,7 +144,8 @@ def test_unsupported_candidates_are_reported_not_fatal() -> None:
         (
             [{"method": "poly", "colour": 1}],
             "candidates[0]: unknown field(s) colour; allowed: method, degree, basis, "
-            "residual_step, residual_values",
+            "residual_step, residual_values, radial_terms, tangential, combined_base, "
+            "residual_interpolant",
         ),
         ([{"method": "poly", "degree": 9}], "degree must be between 1 and 7, got 9"),
     ],

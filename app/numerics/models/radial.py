@@ -221,6 +221,11 @@ class RadialFit:
     map: RadialMap
     parameters: dict[str, Any]  # name → {"value", "stderr"} in physical units
     diagnostics: dict[str, Any]  # rank, condition, evaluations, rms
+    # For the linearised leave-out (crossval.py), in the solver's normalised units:
+    jacobian: FloatArray  # (2n, p) weighted Jacobian at the solution
+    weighted_residuals: FloatArray  # (2n,) √w (target − fit), x rows then y rows
+    sqrt_weights: FloatArray  # (2n,)
+    output_scale: float  # output units per normalised unit
 
 
 class _Problem:
@@ -349,9 +354,9 @@ def fit_radial_map(
         jac=prob.jacobian,
         method="lm",
         x_scale="jac",
-        xtol=1e-12,
-        ftol=1e-12,
-        gtol=1e-12,
+        xtol=1e-10,
+        ftol=1e-10,
+        gtol=1e-10,
         max_nfev=MAX_EVALUATIONS,
     )
     if sol.status <= 0 or not np.isfinite(sol.x).all():
@@ -408,6 +413,10 @@ def fit_radial_map(
             "evaluations": int(sol.nfev),
             "rms_residual": float(np.sqrt(np.sum(sol.fun**2) / n)) * prob.os,
         },
+        J,
+        -sol.fun,
+        np.tile(prob.sw, 2),
+        prob.os,
     )
 
 

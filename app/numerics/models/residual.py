@@ -176,7 +176,8 @@ def build_residual_table(
 def _power_vandermonde() -> FloatArray:
     """Inverse of the 4 × 4 Vandermonde matrix at s = 0, 1/3, 2/3, 1."""
     s = np.linspace(0.0, 1.0, 4)
-    return np.linalg.inv(s[:, None] ** np.arange(4)[None, :])
+    vander: FloatArray = s[:, None] ** np.arange(4.0)[None, :]
+    return np.asarray(np.linalg.inv(vander), dtype=np.float64)
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,176 @@
+"""Cross-validation at the plate's own density (SPEC 4.5).
+
+Every valid node is held out once: plates of at most :data:`LOO_MAX_NODES` nodes
+leave one node out at a time, larger ones are cut into :data:`K_FOLDS` random
+folds (seeded, so the same plate always gives the same folds). A model is fitted
+without the held-out nodes and judged there, forward (µm) and inverse (device
+units), so every candidate is judged on a plate as dense as the one it will be
+fitted on — unlike holding out every other row and column, which judged every
+candidate at half the density and chose badly on coarse plates.
+
+Where a closed form exists no refit is made: the polynomial is a linear smoother,
+so the residuals of a held-out fold F are exactly ``(I − H_FF)⁻¹ e_F`` with H the
+(weighted) hat matrix; for the radial model the same formula with the hat matrix
+of the Jacobian at the solution is the usual linearised leave-out (exact to first
+order in the change of the parameters). The combined and interpolation methods
+are refitted per fold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from .bases import vander2d
+from .errors import CalibrationError
+from .lattice import NodeData
+from .methods import fit_model
+from .models import CalibrationModel
+from .models.radial import fit_radial_map
+from .params import FitParams
+from .poly import Window
+from .report import UM_PER_MM, figures
+
+FloatArray = NDArray[np.float64]
+K_FOLDS = 10
+LOO_MAX_NODES = 60
+SEED = 0
+
+
+def fold_ids(n: int) -> NDArray[np.int64]:
+    """(n,) fold of each valid node: leave-one-out up to LOO_MAX_NODES, else K_FOLDS."""
+    k = n if n <= LOO_MAX_NODES else K_FOLDS
+    ids = np.empty(n, dtype=np.int64)
+    ids[np.random.default_rng(SEED).permutation(n)] = np.arange(n) % k
+    return ids
+
+
+def scheme(n: int) -> str:
+    if n <= LOO_MAX_NODES:
+        return f"leave-one-out over the {n} valid nodes"
+    return f"{K_FOLDS}-fold over the {n} valid nodes (random folds, seed {SEED})"
+
+
+@dataclass(frozen=True)
+class CrossValidation:
+    """Held-out residuals at every valid node: forward in µm, inverse in device units."""
+
+    forward: FloatArray  # (n, 2)
+    inverse: FloatArray  # (n, 2)
+    rows: NDArray[np.int64]
+    cols: NDArray[np.int64]
+    method: str  # "closed form", "linearised" or "refit"
+
+    @property
+    def squared_forward(self) -> FloatArray:
+        """(n,) |forward residual|², µm² (inf where a node could not be predicted)."""
+        sq = np.sum(self.forward**2, axis=1)
+        return np.where(np.isfinite(sq), sq, np.inf)
+
+    def standard_error(self) -> float | None:
+        """Standard error of the cross-validated forward s_R, µm (delta method)."""
+        sq = self.squared_forward
+        n = sq.size
+        ms = float(np.mean(sq))
+        if n < 2 or not math.isfinite(ms) or ms <= 0:
+            return None
+        return float(np.std(sq, ddof=1) / math.sqrt(n) / (2.0 * math.sqrt(ms)))
+
+    def to_dict(self) -> dict[str, Any]:
+        n = int(self.rows.size)
+        fwd = figures(self.forward, self.rows, self.cols)
+        return {
+            "scheme": scheme(n),
+            "evaluation": self.method,
+            "nodes": n,
+            "forward": {**fwd, "s_R_stderr": self.standard_error()},
+            "inverse": figures(self.inverse, self.rows, self.cols),
+        }
+
+
+def cross_validate(data: NodeData, params: FitParams) -> CrossValidation:
+    """Held-out residuals of the method ``params`` names (never ``auto``).
+
+    Raises the :class:`CalibrationError` of a fold's fit when a fold cannot be fitted.
+    """
+    if params.method == "poly":
+        return _poly(data, params)
+    if params.method == "radial":
+        return _radial(data, params)
+    return _refit(data, params)
+
+
+def _held_out(Q: FloatArray, ew: FloatArray, folds: NDArray[np.int64]) -> FloatArray:
+    """(I − H_FF)⁻¹ e_F per fold, for weighted residuals ``ew`` (m, c) of the rows of a
+    weighted design with orthonormal basis ``Q``; NaN for a fold the rest cannot
+    predict (leverage 1)."""
+    out = np.full_like(ew, np.nan)
+    for f in range(int(folds.max()) + 1):
+        idx = np.flatnonzero(folds == f)
+        QF = Q[idx]
+        A = np.eye(idx.size) - QF @ QF.T
+        if np.linalg.cond(A) < 1e12:
+            out[idx] = scipy.linalg.solve(A, ew[idx], assume_a="sym")
+    return out
+
+
+def _orthonormal(design: FloatArray) -> FloatArray:
+    q, _ = np.linalg.qr(design)
+    return q
+
+
+def _poly(data: NodeData, params: FitParams) -> CrossValidation:
+    model = fit_model(data, params)
+    U, X, w, rows, cols = data.flat()
+    sw = np.sqrt(w)
+    folds = fold_ids(U.shape[0])
+    out = []
+    for inputs, res in ((U, X - model.forward(U).points), (X, U - model.inverse(X).points)):
+        s, t = Window.of(inputs).normalise(inputs)
+        Q = _orthonormal(vander2d(s, t, params.degree, "legendre") * sw[:, None])
+        out.append(_held_out(Q, res * sw[:, None], folds) / sw[:, None])
+    return CrossValidation(out[0] * UM_PER_MM, out[1], rows, cols, "closed form")
+
+
+def _radial(data: NodeData, params: FitParams) -> CrossValidation:
+    U, X, w, rows, cols = data.flat()
+    n = U.shape[0]
+    folds = fold_ids(n)
+    out = []
+    for inputs, outputs in ((U, X), (X, U)):
+        fit = fit_radial_map(inputs, outputs, w, params.radial_terms, params.tangential)
+        # Rows: the x residuals of every node, then the y residuals; a node's fold
+        # holds both of its rows.
+        held = (
+            _held_out(
+                _orthonormal(fit.jacobian), fit.weighted_residuals[:, None], np.tile(folds, 2)
+            )[:, 0]
+            / fit.sqrt_weights
+        )
+        out.append(np.stack([held[:n], held[n:]], axis=1) * fit.output_scale)
+    return CrossValidation(out[0] * UM_PER_MM, out[1], rows, cols, "linearised")
+
+
+def _refit(data: NodeData, params: FitParams) -> CrossValidation:
+    U, X, _, rows, cols = data.flat()
+    folds = fold_ids(U.shape[0])
+    fwd = np.full_like(U, np.nan)
+    inv = np.full_like(U, np.nan)
+    for f in range(int(folds.max()) + 1):
+        idx = np.flatnonzero(folds == f)
+        measured = np.array(data.measured)
+        weights = np.array(data.weights)
+        measured[rows[idx], cols[idx]] = np.nan
+        weights[rows[idx], cols[idx]] = 0.0
+        model: CalibrationModel = fit_model(NodeData(data.lattice, measured, weights), params)
+        fwd[idx] = (X[idx] - model.forward(U[idx]).points) * UM_PER_MM
+        inv[idx] = U[idx] - model.inverse(X[idx]).points
+    return CrossValidation(fwd, inv, rows, cols, "refit")
+
+
+__all__ = ["CalibrationError", "CrossValidation", "cross_validate", "fold_ids", "scheme"]
