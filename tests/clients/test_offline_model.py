@@ -20,7 +20,7 @@ from app.numerics.fit import fit
 from app.numerics.params import FitParams
 from app.numerics.plate import Plate
 from app.numerics.serialize import dump_model
-from app.numerics.simulate import simulate_plate
+from app.numerics.simulate import SimulatedDevice, camera_plate, simulate_plate
 
 SIM = simulate_plate(Plate(13, 17, 5.0, 5.0), repetitions=2, seed=3, missing_corner=True)
 RNG = np.random.default_rng(0)
@@ -50,8 +50,36 @@ CASES: list[dict[str, Any]] = [
 ]
 
 
-def exported(params: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
-    model = fit(SIM.measurement, FitParams(**params)).model
+#: A camera lens (Brown–Conrady, decentred) on a 9 × 13 plate, for the lens models.
+LENS_PLATE = camera_plate(9, 13)
+LENS = simulate_plate(
+    LENS_PLATE,
+    SimulatedDevice.camera_lens("brown-barrel", LENS_PLATE, pixel_um=4.0),
+    repetitions=2,
+    seed=1,
+)
+_L = np.asarray(LENS.measurement.mean).reshape(-1, 2)
+_LLO, _LHI = _L.min(axis=0), _L.max(axis=0)
+LENS_UV = np.vstack(
+    [
+        RNG.uniform(_LLO - 0.2 * (_LHI - _LLO), _LHI + 0.2 * (_LHI - _LLO), (20_000, 2)),
+        RNG.uniform(_LLO - 3 * (_LHI - _LLO), _LHI + 3 * (_LHI - _LLO), (500, 2)),
+    ]
+)
+LENS_XY = RNG.uniform(-1.3 * 18, 1.3 * 18, (20_500, 2)) * [1.0, 12 / 18]
+
+LENS_CASES: list[dict[str, Any]] = [
+    {"method": "radial"},
+    {"method": "radial", "radial_terms": 1, "tangential": False},
+    {"method": "radial", "radial_terms": 4, "inverse": "exact"},
+    {"method": "combined", "combined_base": "radial"},
+    {"method": "combined", "degree": 3, "residual_interpolant": "spline"},
+    {"method": "combined", "combined_base": "radial", "residual_interpolant": "spline"},
+]
+
+
+def exported(params: dict[str, Any], sim: Any = SIM) -> tuple[Any, dict[str, Any]]:
+    model = fit(sim.measurement, FitParams(**params)).model
     return model, json.loads(json.dumps(dump_model(model)))
 
 
@@ -76,6 +104,15 @@ def test_forward_and_both_inverses_equal_the_core(params: dict[str, Any], policy
             model.inverse(XY, extrapolation=policy, exact=exact),
             offline.inverse(XY, extrapolation=policy, exact=exact),
         )
+
+
+@pytest.mark.parametrize("params", LENS_CASES, ids=lambda p: "-".join(map(str, p.values())))
+def test_lens_models_equal_the_core(params: dict[str, Any]) -> None:
+    model, document = exported(params, LENS)
+    offline = load_model(document)
+    same(model.forward(LENS_UV), offline.forward(LENS_UV))
+    for exact in (False, True):
+        same(model.inverse(LENS_XY, exact=exact), offline.inverse(LENS_XY, exact=exact))
 
 
 def test_exact_inverse_mode_is_the_default_when_the_model_says_so() -> None:

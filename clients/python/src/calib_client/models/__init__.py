@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike
 
 from ..errors import OutOfDomainError
 from ..result import TransformResult
-from . import combined, interp, poly  # noqa: F401 - they register their methods
+from . import combined, interp, poly, radial  # noqa: F401 - they register their methods
 from ._base import EVALUATORS, Evaluation, Evaluator, register
 from ._common import ModelFormatError, Solver
 
@@ -80,7 +80,10 @@ class Model:
     def forward(self, points: ArrayLike, extrapolation: str = "flag") -> TransformResult:
         """(N, 2) device coordinates (u, v) → plate mm (x, y)."""
         pts = _as_points(points)
-        return self._finish(self._evaluator.forward(pts), extrapolation)
+        # Points far outside may diverge (overflow, inf − inf): they end up flagged.
+        with np.errstate(all="ignore"):
+            ev = self._evaluator.forward(pts)
+        return self._finish(ev, extrapolation)
 
     def inverse(
         self, points: ArrayLike, extrapolation: str = "flag", exact: bool | None = None
@@ -92,7 +95,12 @@ class Model:
         """
         pts = _as_points(points)
         use_exact = (self.inverse_mode == "exact") if exact is None else exact
-        ev = self._evaluator.inverse_exact(pts) if use_exact else self._evaluator.inverse_fit(pts)
+        with np.errstate(all="ignore"):
+            ev = (
+                self._evaluator.inverse_exact(pts)
+                if use_exact
+                else self._evaluator.inverse_fit(pts)
+            )
         return self._finish(ev, extrapolation)
 
     def _finish(self, ev: Evaluation, policy: str) -> TransformResult:

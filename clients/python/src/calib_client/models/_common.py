@@ -387,3 +387,196 @@ def newton(
         active = active[go & ~done]
     bad = running | failed | (det * orient <= 0.0)
     return np.stack([u, v], axis=1), bad
+
+
+@dataclass(frozen=True)
+class RadialMap:
+    """A Brown–Conrady map (a ``{"kind": "radial"}`` object).
+
+    d = (p − centre) · (1 / scale), r² = dx² + dy²,
+    g = d (1 + k1 r² + k2 r⁴ + k3 r⁶ + k4 r⁸) + (2 p1 dx dy + p2 (r² + 2 dx²),
+                                              p1 (r² + 2 dy²) + 2 p2 dx dy),
+    output = affine[:, 0] + affine[:, 1] gx + affine[:, 2] gy.
+    """
+
+    center: tuple[float, float]
+    inv_scale: float
+    scale: float
+    k: tuple[float, float, float, float]  # unused terms are 0
+    p: tuple[float, float]
+    affine: FloatArray  # (2, 3)
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str) -> RadialMap:
+        center = _floats(field(d, "center", where), (2,), f"{where}.center")
+        scale = float(field(d, "scale", where))
+        if not scale > 0:
+            raise ModelFormatError(f"{where}.scale must be positive, got {scale!r}")
+        radial = _floats(field(d, "radial", where), None, f"{where}.radial")
+        if radial.ndim != 1 or not 1 <= radial.size <= 4:
+            raise ModelFormatError(f"{where}.radial must hold 1 to 4 coefficients")
+        tangential = field(d, "tangential", where)
+        p = (0.0, 0.0)
+        if tangential is not None:
+            pt = _floats(tangential, (2,), f"{where}.tangential")
+            p = (float(pt[0]), float(pt[1]))
+        k = [*radial.tolist(), 0.0, 0.0, 0.0][:4]
+        affine = _floats(field(d, "affine", where), (2, 3), f"{where}.affine")
+        return cls(
+            (float(center[0]), float(center[1])),
+            1.0 / scale,
+            scale,
+            (float(k[0]), float(k[1]), float(k[2]), float(k[3])),
+            p,
+            affine,
+        )
+
+    def _distort(
+        self, u: FloatArray, v: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        dx = (u - self.center[0]) * self.inv_scale
+        dy = (v - self.center[1]) * self.inv_scale
+        k1, k2, k3, k4 = self.k
+        p1, p2 = self.p
+        r2 = dx * dx + dy * dy
+        f = 1.0 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
+        gx = dx * f + 2.0 * p1 * dx * dy + p2 * (r2 + 2.0 * dx * dx)
+        gy = dy * f + p1 * (r2 + 2.0 * dy * dy) + 2.0 * p2 * dx * dy
+        return dx, dy, r2, gx, gy
+
+    def __call__(self, pts: FloatArray) -> FloatArray:
+        _, _, _, gx, gy = self._distort(pts[:, 0], pts[:, 1])
+        a = self.affine
+        return np.stack(
+            [a[0, 0] + a[0, 1] * gx + a[0, 2] * gy, a[1, 0] + a[1, 1] * gx + a[1, 2] * gy], axis=1
+        )
+
+    def value_and_jacobian(
+        self, u: FloatArray, v: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """R(u, v) and ∂R/∂(u, v): (x, y, j00, j01, j10, j11)."""
+        dx, dy, r2, gx, gy = self._distort(u, v)
+        k1, k2, k3, k4 = self.k
+        p1, p2 = self.p
+        f = 1.0 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
+        fp = k1 + r2 * (2.0 * k2 + r2 * (3.0 * k3 + r2 * 4.0 * k4))
+        gxx = f + 2.0 * dx * dx * fp + 2.0 * p1 * dy + 6.0 * p2 * dx
+        gxy = 2.0 * dx * dy * fp + 2.0 * p1 * dx + 2.0 * p2 * dy
+        gyy = f + 2.0 * dy * dy * fp + 6.0 * p1 * dy + 2.0 * p2 * dx
+        a, s = self.affine, self.inv_scale
+        x = a[0, 0] + a[0, 1] * gx + a[0, 2] * gy
+        y = a[1, 0] + a[1, 1] * gx + a[1, 2] * gy
+        j00 = (a[0, 1] * gxx + a[0, 2] * gxy) * s
+        j01 = (a[0, 1] * gxy + a[0, 2] * gyy) * s
+        j10 = (a[1, 1] * gxx + a[1, 2] * gxy) * s
+        j11 = (a[1, 1] * gxy + a[1, 2] * gyy) * s
+        return x, y, j00, j01, j10, j11
+
+    @property
+    def orientation(self) -> float:
+        """Sign of det J at the distortion centre (+1 or −1)."""
+        c = np.array([self.center[0]]), np.array([self.center[1]])
+        _, _, j00, j01, j10, j11 = self.value_and_jacobian(*c)
+        return 1.0 if float((j00 * j11 - j01 * j10)[0]) > 0 else -1.0
+
+
+def newton_radial(
+    rmap: RadialMap, targets: FloatArray, start: FloatArray, solver: Solver
+) -> tuple[FloatArray, BoolArray]:
+    """Solve R(u) = targets by Newton from ``start``; returns (u, bad), NaN where bad.
+
+    A step is taken only while det J keeps the sign it has at the distortion centre;
+    converged once |du| ≤ tol and |dv| ≤ tol, tol = max(solver tolerance, 8 ulps of
+    max(|centre|) + 2 scale); at most ``newton_maxit`` steps.
+    """
+    largest = max(abs(c) for c in rmap.center) + 2.0 * rmap.scale
+    tol = max(solver.newton_tol, 8.0 * np.finfo(np.float64).eps * largest)
+    orient = rmap.orientation
+    u = np.array(start[:, 0], dtype=np.float64)
+    v = np.array(start[:, 1], dtype=np.float64)
+    ok = np.zeros(u.shape[0], dtype=bool)
+    active = np.arange(u.shape[0])
+    for _ in range(solver.newton_maxit):
+        if active.size == 0:
+            break
+        ua, va = u[active], v[active]
+        x, y, j00, j01, j10, j11 = rmap.value_and_jacobian(ua, va)
+        det = j00 * j11 - j01 * j10
+        go = det * orient > 0.0  # NaN fails too
+        rx = targets[active, 0] - x
+        ry = targets[active, 1] - y
+        with np.errstate(divide="ignore", invalid="ignore"):
+            du = (j11 * rx - j01 * ry) / det
+            dv = (j00 * ry - j10 * rx) / det
+        u[active[go]] = ua[go] + du[go]
+        v[active[go]] = va[go] + dv[go]
+        done = go & (np.abs(du) <= tol) & (np.abs(dv) <= tol)
+        ok[active[done]] = True
+        active = active[go & ~done]
+    out = np.stack([u, v], axis=1)
+    out[~ok] = np.nan
+    return out, ~ok
+
+
+@dataclass(frozen=True)
+class PatchTable:
+    """A residual map with one bicubic polynomial per cell (``residual_interpolant``
+    ``spline``): ``coef`` (ny − 1, nx − 1, 32), coefficient of s^a t^b for output o at
+    ``16 o + a + 4 b``, in the cell's local coordinates."""
+
+    step: float
+    idx_x: FloatArray
+    idx_y: FloatArray
+    coef: FloatArray
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str) -> PatchTable:
+        step = float(field(d, "step", where))
+        idx_x = _floats(field(d, "idx_x", where), None, f"{where}.idx_x")
+        idx_y = _floats(field(d, "idx_y", where), None, f"{where}.idx_y")
+        if idx_x.ndim != 1 or idx_y.ndim != 1 or idx_x.size < 2 or idx_y.size < 2:
+            raise ModelFormatError(f"{where}: idx_x and idx_y need at least 2 entries each")
+        coef = _floats(
+            field(d, "coef", where), (idx_y.size - 1, idx_x.size - 1, 32), f"{where}.coef"
+        )
+        return cls(step, idx_x, idx_y, coef)
+
+    def __call__(self, lattice: Lattice, pts: FloatArray) -> FloatArray:
+        """(N, 2) T(x) at (N, 2) plate positions."""
+        isx, isy = lattice.inv_step
+        fx = (pts[:, 0] - lattice.x0) * isx
+        fy = (pts[:, 1] - lattice.y0) * isy
+        cx = clamp_floor(fx / self.step, self.idx_x.size - 2.0).astype(np.int64)
+        cy = clamp_floor(fy / self.step, self.idx_y.size - 2.0).astype(np.int64)
+        s = (fx - self.idx_x[cx]) / (self.idx_x[cx + 1] - self.idx_x[cx])
+        t = (fy - self.idx_y[cy]) / (self.idx_y[cy + 1] - self.idx_y[cy])
+        c = self.coef[cy, cx]  # (N, 32)
+        out = np.empty((pts.shape[0], 2))
+        for o in range(2):
+            rows = [
+                ((c[:, 16 * o + 4 * b + 3] * s + c[:, 16 * o + 4 * b + 2]) * s
+                 + c[:, 16 * o + 4 * b + 1]) * s + c[:, 16 * o + 4 * b]
+                for b in range(4)
+            ]  # fmt: skip
+            out[:, o] = ((rows[3] * t + rows[2]) * t + rows[1]) * t + rows[0]
+        return out
+
+
+Base = Poly | RadialMap
+Table = ResidualTable | PatchTable
+
+
+def base_from_dict(d: Any, where: str) -> Base:
+    """A polynomial, or a radial map (``"kind": "radial"``)."""
+    if isinstance(d, dict) and d.get("kind") == "radial":
+        return RadialMap.from_dict(d, where)
+    return Poly.from_dict(d, where)
+
+
+def solve_base(
+    base: Base, targets: FloatArray, start: FloatArray, solver: Solver
+) -> tuple[FloatArray, BoolArray]:
+    """Newton on base(u) = targets, by the rule of the base's kind."""
+    if isinstance(base, RadialMap):
+        return newton_radial(base, targets, start, solver)
+    return newton(base, targets, start, solver)
