@@ -1,8 +1,10 @@
-"""Command line: ``python -m app serve | migrate | keys … | demo [--serve]``."""
+"""Command line: ``python -m app serve | migrate | keys … | demo [--serve] | backup PATH |
+verify``."""
 
 from __future__ import annotations
 
 import argparse
+import sqlite3
 import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -82,6 +84,49 @@ def cmd_demo(settings: Settings, args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_backup(settings: Settings, args: argparse.Namespace) -> int:
+    """A consistent copy of a live SQLite database; for PostgreSQL, how to make one."""
+    from pathlib import Path
+
+    from app.core.db import is_sqlite
+    from app.ops.integrity import BackupError, backup_sqlite, pg_dump_advice
+
+    if not is_sqlite(settings.database_url):
+        print(pg_dump_advice(settings.database_url, args.path))
+        return 2
+    try:
+        size = backup_sqlite(settings.database_url, Path(args.path), overwrite=args.overwrite)
+    except (BackupError, OSError, sqlite3.Error) as exc:
+        print(f"backup failed: {exc}", file=sys.stderr)
+        return 1
+    print(f"backed up {settings.database_url} to {args.path} ({size} bytes; integrity ok)")
+    return 0
+
+
+def cmd_verify(settings: Settings, args: argparse.Namespace) -> int:
+    """Every stored grid and model against its content hash, versions, active calibrations."""
+    from app.core.migrate import SchemaOutdatedError, check_schema
+    from app.ops.integrity import verify
+
+    db = _database(settings)
+    try:
+        check_schema(db.engine)
+        report = verify(db.engine)
+    except SchemaOutdatedError as exc:
+        print(exc, file=sys.stderr)
+        return 1
+    finally:
+        db.dispose()
+    checked = f"{report.grids} grids, {report.calibrations} calibrations, {report.devices} devices"
+    if report.ok:
+        print(f"verified {checked}: no problem found")
+        return 0
+    print(f"checked {checked}: {len(report.problems)} problems", file=sys.stderr)
+    for problem in report.problems:
+        print(f"  - {problem}", file=sys.stderr)
+    return 1
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m app", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -106,6 +151,16 @@ def parser() -> argparse.ArgumentParser:
     revoke = keys_sub.add_parser("revoke")
     revoke.add_argument("key_id")
     sub.add_parser("warm", help="compile the transform kernels into numba's disk cache")
+    backup = sub.add_parser(
+        "backup", help="copy a live SQLite database consistently (PostgreSQL: how to)"
+    )
+    backup.add_argument("path", help="the file to write")
+    backup.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    sub.add_parser(
+        "verify",
+        help="check every grid and model against its content hash, gapless versions and "
+        "one active calibration per device; exit status 1 if anything is wrong",
+    )
     return p
 
 
@@ -127,6 +182,8 @@ COMMANDS = {
     "keys": cmd_keys,
     "demo": cmd_demo,
     "warm": cmd_warm,
+    "backup": cmd_backup,
+    "verify": cmd_verify,
 }
 
 

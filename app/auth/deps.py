@@ -8,18 +8,12 @@ from typing import Annotated
 from fastapi import Depends, Request
 from starlette.concurrency import run_in_threadpool
 
-from app.auth.service import KeyCache, Principal, hash_secret, lookup_principal
-from app.core.db import Database
+from app.auth.service import KeyCache, Principal, hash_secret, load_principal
 from app.core.errors import AppError
 
 BEARER = {"WWW-Authenticate": "Bearer"}
 MISSING_KEY = "missing API key: send the header 'Authorization: Bearer <key>'"
 BAD_KEY = "invalid or revoked API key"
-
-
-def _lookup(db: Database, secret_hash: str) -> Principal | None:
-    with db.read_session() as session:
-        return lookup_principal(session, secret_hash)
 
 
 async def authenticate(request: Request) -> Principal:
@@ -36,12 +30,10 @@ async def authenticate(request: Request) -> Principal:
     cache: KeyCache = state.key_cache
     freshness, principal = cache.lookup(secret_hash)
     if freshness == "miss":
-        principal = await run_in_threadpool(_lookup, state.db, secret_hash)
-        cache.put(secret_hash, principal)
+        principal = await run_in_threadpool(load_principal, state.db, cache, secret_hash)
     elif freshness == "stale":
         state.revalidator.schedule(
-            ("key", secret_hash),
-            lambda: cache.put(secret_hash, _lookup(state.db, secret_hash)),
+            ("key", secret_hash), lambda: load_principal(state.db, cache, secret_hash)
         )
     if principal is None:
         raise AppError(401, BAD_KEY, headers=BEARER)

@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 
 from app.auth import service
 from app.auth.deps import Admin
@@ -26,8 +26,7 @@ def list_keys(session: ReadSession, _: Admin) -> KeyList:
 
 
 @router.delete("/{key_id}", response_model=KeyRead, responses=problems(401, 403, 404))
-def revoke_key(key_id: str, request: Request, session: WriteSession, principal: Admin) -> KeyRead:
+def revoke_key(key_id: str, session: WriteSession, principal: Admin) -> KeyRead:
     """Revoke an API key; it stops working at once in this process."""
     key = service.revoke_key(session, key_id, actor=principal.key_id)
-    request.app.state.key_cache.clear()
     return KeyRead.model_validate(key)

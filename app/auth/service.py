@@ -4,7 +4,9 @@ Secrets are 32 random bytes (URL-safe base64) prefixed with ``calib_``; being
 high-entropy, a plain SHA-256 is the right hash (a slow password hash would only
 slow every request down). Verification results are cached for
 ``active_cache_seconds``: a revoked key stops working in the process that revoked
-it at once, and in other processes within that time.
+it as soon as the revocation commits (before its response is sent; a lookup that
+began earlier cannot put the old answer back, see :mod:`app.core.invalidation`),
+and in other processes within that time.
 """
 
 from __future__ import annotations
@@ -18,12 +20,15 @@ from sqlalchemy.orm import Session
 
 from app.audit import service as audit
 from app.auth.models import ROLES, ApiKey
-from app.core.db import utcnow
+from app.core.db import Database, utcnow
 from app.core.errors import AppError
-from app.core.revalidate import TtlCache
+from app.core.invalidation import StampedTtlCache, Topic
 
 ENV_ADMIN_KEY_ID = "key_env_admin"
 ROLE_RANK = {role: rank for rank, role in enumerate(ROLES)}
+#: Any change to a key (created, revoked, its secret replaced): every process's
+#: :class:`KeyCache` forgets what it knew once the change commits.
+KEYS_CHANGED = Topic("API keys")
 
 
 @dataclass(frozen=True)
@@ -71,6 +76,7 @@ def create_key(
     session.add(key)
     session.flush()
     audit.record(session, "key.create", actor=actor, key_id=key.id, role=role, label=label)
+    KEYS_CHANGED.after_commit(session)
     return key, secret
 
 
@@ -86,6 +92,7 @@ def revoke_key(session: Session, key_id: str, *, actor: str | None) -> ApiKey:
         key.revoked_at = utcnow()
         audit.record(session, "key.revoke", actor=actor, key_id=key_id)
         session.flush()
+    KEYS_CHANGED.after_commit(session)
     return key
 
 
@@ -100,6 +107,7 @@ def ensure_env_admin_key(session: Session, secret: str) -> None:
     elif key.secret_hash != wanted or key.revoked_at is not None:
         key.secret_hash, key.revoked_at = wanted, None
         session.flush()
+        KEYS_CHANGED.after_commit(session)
 
 
 def count_admin_keys(session: Session) -> int:
@@ -111,8 +119,13 @@ def count_admin_keys(session: Session) -> int:
     return int(session.scalar(query) or 0)
 
 
-class KeyCache(TtlCache[Principal | None]):
-    """Secret hash → principal (None: no such key, or revoked), see :mod:`app.core.revalidate`."""
+class KeyCache(StampedTtlCache[Principal | None]):
+    """Secret hash → principal (None: no such key, or revoked), see :mod:`app.core.revalidate`;
+    emptied by :data:`KEYS_CHANGED`."""
+
+    def __init__(self, ttl: float, grace: float | None = None) -> None:
+        super().__init__(ttl, grace)
+        KEYS_CHANGED.subscribe(self)
 
     def get(self, secret_hash: str) -> tuple[bool, Principal | None]:
         """(True, principal) while fresh; (False, None) otherwise (the history browser's API)."""
@@ -125,3 +138,13 @@ def lookup_principal(session: Session, secret_hash: str) -> Principal | None:
     if key is None or key.revoked_at is not None:
         return None
     return Principal(key.id, key.role)
+
+
+def load_principal(db: Database, cache: KeyCache, secret_hash: str) -> Principal | None:
+    """Look the key up in the database and cache the answer — unless a change to the keys
+    committed while it was being read (then the next request looks again)."""
+    stamp = cache.stamp()
+    with db.read_session() as session:
+        principal = lookup_principal(session, secret_hash)
+    cache.put(secret_hash, principal, stamp)
+    return principal

@@ -26,8 +26,8 @@ STATUSES = ("active", "superseded", "rejected", "candidate")
 class Calibration(Base):
     """One fitted calibration. Everything but the status fields is written once.
 
-    ``first_activated_at`` marks calibrations that have ever been active: ``at=``
-    resolution chooses among those.
+    ``first_activated_at`` marks calibrations that have ever been active; which one
+    applies at a time is decided by the :class:`Activation` rows.
     """
 
     __tablename__ = "calibrations"
@@ -70,3 +70,25 @@ class Calibration(Base):
     # No query may hide in an attribute access: load explicitly or not at all.
     device: Mapped[Device] = relationship(lazy="raise")
     grid: Mapped[Grid] = relationship(lazy="raise")
+
+
+class Activation(Base):
+    """One activation, an interval of validity's ``since`` (conditions-database style).
+
+    From ``since`` (the calibration's ``valid_from``) on, ``calibration_id`` applies —
+    except where a later activation (a higher ``id``: activations of one device are
+    serialised by its lock) claims the time again. Rows are only ever added: the
+    history of who made which calibration apply when is never rewritten.
+    """
+
+    __tablename__ = "calibration_activations"
+    __table_args__ = (Index("ix_calibration_activations_device_order", "device_id", "id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    device_id: Mapped[str] = mapped_column(ForeignKey("devices.id", ondelete="CASCADE"))
+    calibration_id: Mapped[int] = mapped_column(
+        ForeignKey("calibrations.id", ondelete="CASCADE"), index=True
+    )
+    since: Mapped[datetime] = mapped_column(UTCDateTime())
+    activated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    activated_by: Mapped[str | None] = mapped_column(String(40), default=None)

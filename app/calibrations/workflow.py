@@ -15,16 +15,18 @@ from typing import Any
 from sqlalchemy.orm import Session
 from starlette.responses import Response
 
+from app.auth.service import ROLE_RANK
 from app.calibrations import service
 from app.calibrations.core import fit_measurement
 from app.calibrations.models import Calibration
+from app.core.db import utcnow
 from app.core.errors import AppError
 from app.core.idempotency import Idempotency
 from app.core.responses import dumps
 from app.devices import service as devices
 from app.grids import service as grids
 from app.grids.parsing import ParsedUpload
-from app.numerics.fit import FitResult
+from app.numerics.fit import FitResult, acceptance
 from app.numerics.params import FitParams
 
 
@@ -44,16 +46,86 @@ def device_params(
     return devices.resolve_params(device.profile, overrides, field=field)
 
 
-def _maybe_activate(
-    session: Session,
-    calibration: Calibration,
-    activate: bool | None,
-    params: FitParams,
-    actor: str,
-) -> None:
-    wanted = params.auto_activate if activate is None else activate
-    if wanted and calibration.status == "candidate":
-        service.activate(session, calibration.device_id, calibration.version, actor=actor)
+@dataclass(frozen=True)
+class ActivationPolicy:
+    """Who may activate by fitting (issue 9, item 6).
+
+    Activation is an admin's act. A fit by anyone else activates only where the
+    device's profile — as the admin set it, not as the request overrode it — says
+    ``auto_activate``, and only a calibration that passes the profile's own
+    thresholds; asking for more (``"activate": true`` or ``?activate=true``) is a 403.
+    """
+
+    device_id: str
+    role: str
+    profile: FitParams
+    activate: bool | None
+
+    @property
+    def is_admin(self) -> bool:
+        return ROLE_RANK[self.role] >= ROLE_RANK["admin"]
+
+    def wanted(self, params: FitParams) -> bool:
+        return params.auto_activate if self.activate is None else self.activate
+
+    def check_before_fit(self, params: FitParams) -> None:
+        """403 at once when the profile forbids what the request asks (nothing computed)."""
+        if self.wanted(params) and not self.is_admin and not self.profile.auto_activate:
+            raise AppError(
+                403,
+                f"activating a calibration is an admin's act: the profile of device "
+                f"{self.device_id!r} does not set auto_activate, so a fit by a key with the "
+                f"{self.role} role cannot activate it; fit with activate=false and ask an "
+                "admin to activate the version",
+            )
+
+    def decide(self, result: FitResult) -> bool:
+        """Whether to activate the fitted calibration; 403 if asked for and not allowed."""
+        if not self.wanted(result.params):
+            return False
+        if self.is_admin:
+            return bool(result.accepted)
+        reasons = list(result.rejection_reasons)
+        reasons += [r for r in acceptance(result.summary, self.profile) if r not in reasons]
+        if not reasons:
+            return True
+        if self.activate:
+            raise AppError(
+                403,
+                f"a key with the {self.role} role may activate only a calibration that passes "
+                f"the thresholds of device {self.device_id!r}'s profile, and this one does not "
+                f"({'; '.join(reasons)}); nothing was stored: fit with activate=false, and an "
+                "admin may activate it with force=true",
+            )
+        return False
+
+
+def activation_policy(
+    read: Session, device_id: str, role: str, activate: bool | None
+) -> ActivationPolicy:
+    profile = devices.resolve_params(devices.get_device(read, device_id).profile, field="profile")
+    return ActivationPolicy(device_id, role, profile, activate)
+
+
+def check_validity_begun(valid_from: datetime | None, field: str) -> None:
+    """422 when a calibration to be activated would only apply in the future."""
+    if valid_from is None or valid_from <= utcnow():
+        return
+    stamp = valid_from.isoformat().replace("+00:00", "Z")
+    detail = (
+        f"{field} {stamp} is still to come: a calibration can be activated only once its "
+        "validity has begun (the active calibration is the one that applies now); send "
+        "activate=false to store it without activating"
+    )
+    raise AppError(422, detail, errors=[{"field": field, "message": detail}])
+
+
+def _activate_new(session: Session, calibration: Calibration, actor: str) -> dict[str, Any]:
+    """Activate the calibration just stored; its answer, with the periods it now covers."""
+    if calibration.status != "candidate":
+        return service.read_dict(calibration)
+    done = service.activate(session, calibration.device_id, calibration.version, actor=actor)
+    return done.to_dict()
 
 
 def upload(
@@ -65,6 +137,7 @@ def upload(
     fit: bool,
     activate: bool | None,
     actor: str,
+    role: str,
     idem: Idempotency,
 ) -> Response:
     """POST /grids: parse, test stability, fit (optional), then store all of it at once."""
@@ -72,10 +145,16 @@ def upload(
     if replay is not None:
         return replay
     params = device_params(read, device_id, field="profile")
+    policy = activation_policy(read, device_id, role, activate)
     read.rollback()
+    if fit:
+        policy.check_before_fit(params)
     parsed: ParsedUpload = parse()
     stability = grids.stability_report(parsed.measurement, params.stability_p)
     result = fit_measurement(parsed.measurement, params, stability) if fit else None
+    activating = result is not None and policy.decide(result)
+    if activating:
+        check_validity_begun(parsed.measured_at, "measured_at")
 
     devices.lock_device(session, device_id)
     replay = idem.replay(session)
@@ -95,8 +174,11 @@ def upload(
             valid_from=grid.measured_at,
             actor=actor,
         )
-        _maybe_activate(session, calibration, activate, result.params, actor)
-        calibration_body = service.read_dict(calibration)
+        calibration_body = (
+            _activate_new(session, calibration, actor)
+            if activating
+            else service.read_dict(calibration)
+        )
     body = dumps(
         {
             "grid": grids.to_read(grid).model_dump(mode="json", exclude={"measured"}),
@@ -117,6 +199,7 @@ def fit_grid(
     activate: bool | None,
     valid_from: datetime | None,
     actor: str,
+    role: str,
     idem: Idempotency,
 ) -> Response:
     """POST /calibrations: fit a stored grid with the profile plus ``overrides``."""
@@ -124,6 +207,7 @@ def fit_grid(
     if replay is not None:
         return replay
     params = device_params(read, device_id, overrides)
+    policy = activation_policy(read, device_id, role, activate)
     grid = grids.get_grid(read, device_id, grid_id, with_data=True)
     measurement = grids.measurement_of(grid)
     grid_hash, measured_at = grid.content_hash, grid.measured_at
@@ -134,7 +218,11 @@ def fit_grid(
             "valid_from must be an RFC 3339 time with a zone (e.g. 'Z')",
             errors=[{"field": "valid_from", "message": "time zone missing"}],
         )
+    policy.check_before_fit(params)
     result: FitResult = fit_measurement(measurement, params)
+    activating = policy.decide(result)
+    if activating:
+        check_validity_begun(valid_from or measured_at, "valid_from")
 
     devices.lock_device(session, device_id)
     replay = idem.replay(session)
@@ -149,7 +237,8 @@ def fit_grid(
         valid_from=valid_from or measured_at,
         actor=actor,
     )
-    _maybe_activate(session, calibration, activate, result.params, actor)
-    body = dumps(service.read_dict(calibration))
+    body = dumps(
+        _activate_new(session, calibration, actor) if activating else service.read_dict(calibration)
+    )
     idem.save(session, 201, body)
     return Outcome(201, body).response()

@@ -65,7 +65,9 @@ def timeline(points: Sequence[Mapping[str, Any]]) -> Figure:
     fig.suptitle("Calibration history: accuracy and drift", fontsize=12, fontweight="bold")
     ax_s.set_ylabel("s_R (µm)", fontsize=10)
     ax_d.set_ylabel("drift RMS (µm)", fontsize=10)
-    ax_s.set_title("forward s_R of each calibration", fontsize=9, color="0.25", y=1.0)
+    ax_s.set_title(
+        "cross-validated forward s_R of each calibration", fontsize=9, color="0.25", y=1.0
+    )
     ax_d.set_title(
         "drift from the previous calibration (RMS over the plate)",
         fontsize=9,

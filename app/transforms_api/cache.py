@@ -5,18 +5,25 @@
 * :class:`ResolverCache`: device → its active calibration, trusted for
   ``active_cache_seconds`` (2 s by default) and then revalidated in the background
   (:mod:`app.core.revalidate`); ``(device, version)`` → calibration id, forever
-  (versions never change meaning). An activation made by this process drops the
-  device's entry at once; other processes see it within the TTL plus one lookup.
+  (versions never change meaning). It subscribes to
+  :data:`app.calibrations.service.ACTIVE_CHANGED`: an activation committed by this
+  process drops the device's entry before the activation's response is sent, and a
+  lookup that began before that commit cannot put the old answer back
+  (:mod:`app.core.invalidation`). Other processes see it within the TTL plus one
+  lookup.
 """
 
 from __future__ import annotations
 
 import threading
 from collections import OrderedDict
+from collections.abc import Hashable
 from dataclasses import dataclass
 
+from app.calibrations.service import ACTIVE_CHANGED
+from app.core.invalidation import StampedTtlCache
 from app.core.metrics import MODEL_CACHE
-from app.core.revalidate import State, TtlCache
+from app.core.revalidate import State
 from app.numerics.models import CalibrationModel
 
 CACHE_HIT, CACHE_MISS = MODEL_CACHE.labels("hit"), MODEL_CACHE.labels("miss")
@@ -56,17 +63,24 @@ class ModelCache:
 
 class ResolverCache:
     def __init__(self, ttl: float) -> None:
-        self._active: TtlCache[int] = TtlCache(ttl)
+        self._active: StampedTtlCache[int] = StampedTtlCache(ttl)
         self._versions: dict[tuple[str, int], int] = {}
+        ACTIVE_CHANGED.subscribe(self)
 
     def active(self, device_id: str) -> tuple[State, int | None]:
         return self._active.lookup(device_id)
 
-    def put_active(self, device_id: str, calibration_id: int) -> None:
-        self._active.put(device_id, calibration_id)
+    def stamp(self) -> int:
+        """Take before looking the active version up; pass to :meth:`put_active`."""
+        return self._active.stamp()
 
-    def forget_active(self, device_id: str) -> None:
-        self._active.forget(device_id)
+    def put_active(self, device_id: str, calibration_id: int, stamp: int | None = None) -> None:
+        """Cache the active version, unless an activation committed since ``stamp``."""
+        self._active.put(device_id, calibration_id, stamp)
+
+    def invalidate(self, key: Hashable | None = None) -> None:
+        """Forget the active version of device ``key`` (None: of every device)."""
+        self._active.invalidate(key)
 
     def version(self, device_id: str, version: int) -> int | None:
         return self._versions.get((device_id, version))

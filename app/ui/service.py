@@ -50,7 +50,13 @@ class DeviceRow:
 
 
 def _forward(summary: Mapping[str, Any] | None, name: str) -> float | None:
-    value = ((summary or {}).get("forward") or {}).get(name)
+    """A headline forward figure: the cross-validated one (``s_R_cv``, ``R_max_cv``)
+    where the calibration has it, else the fit-node one (calibrations made before
+    cross-validation existed)."""
+    fwd = (summary or {}).get("forward") or {}
+    value = fwd.get(f"{name}_cv")
+    if value is None:
+        value = fwd.get(name)
     return float(value) if isinstance(value, int | float) else None
 
 
@@ -145,8 +151,9 @@ class TimelineRow:
     s_r: float | None
     r_max: float | None
     rejection_reasons: list[str]
-    valid_until: datetime | None = None
-    shadowed: bool = False
+    #: The intervals of validity it covers now (empty: never activated, or every period it
+    #: had was claimed by later activations).
+    periods: list[calibrations.Period] = field(default_factory=list)
     drift: DriftFigures | None = None
 
     def point(self) -> dict[str, Any]:
@@ -191,14 +198,15 @@ def _timeline_rows(session: Session, device_id: str) -> list[TimelineRow]:
     return rows
 
 
-def _assign_validity(rows: Sequence[TimelineRow]) -> None:
-    """``at=T`` picks the ever-activated version with the latest valid_from ≤ T (ties: the
-    higher version), so each such version is in use until the next one's valid_from."""
-    used = sorted((r for r in rows if r.ever_active), key=lambda r: (r.valid_from, r.version))
-    for row, nxt in zip(used, [*used[1:], None], strict=True):
-        if nxt is not None:
-            row.valid_until = nxt.valid_from
-            row.shadowed = nxt.valid_from == row.valid_from
+def _assign_validity(
+    rows: Sequence[TimelineRow], claims: Sequence[tuple[int, int, datetime]]
+) -> list[calibrations.Period]:
+    """The device's intervals of validity (``at=`` resolution: the latest activation whose
+    valid_from ≤ T applies at T), and each row's share of them."""
+    timeline = calibrations.periods(claims)
+    for row in rows:
+        row.periods = [p for p in timeline if p.calibration_id == row.id]
+    return timeline
 
 
 def load_model(session: Session, models: ModelCache, calibration_id: int) -> CalibrationModel:
@@ -260,6 +268,8 @@ class DeviceView:
     device: Device
     resolved: dict[str, Any]
     rows: list[TimelineRow] = field(default_factory=list)
+    #: Which calibration applies when, oldest interval first.
+    validity: list[calibrations.Period] = field(default_factory=list)
 
     @property
     def newest_first(self) -> list[TimelineRow]:
@@ -277,7 +287,7 @@ def device_view(
     device = devices.get_device(session, device_id)
     view = DeviceView(device, devices.resolve_params(device.profile, field="profile").to_dict())
     view.rows = _timeline_rows(session, device_id)
-    _assign_validity(view.rows)
+    view.validity = _assign_validity(view.rows, calibrations.activation_claims(session, device_id))
     _assign_drift(session, models, cache, view.rows)
     return view
 

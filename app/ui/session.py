@@ -29,8 +29,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from app.auth.deps import BAD_KEY, check_role
-from app.auth.service import KeyCache, Principal, hash_secret, lookup_principal
-from app.core.db import Database
+from app.auth.service import KeyCache, Principal, hash_secret, load_principal
 from app.core.errors import AppError
 
 COOKIE = "calib_session"
@@ -128,18 +127,12 @@ def check_csrf(session: Session | None, token: str | None) -> None:
         )
 
 
-def _lookup(db: Database, secret_hash: str) -> Principal | None:
-    with db.read_session() as read:
-        return lookup_principal(read, secret_hash)
-
-
 async def principal_for(request: Request, key_hash: str) -> Principal | None:
     """The key's principal through the API's own key cache; None if unknown or revoked."""
     cache: KeyCache = request.app.state.key_cache
     hit, principal = cache.get(key_hash)
     if not hit:
-        principal = await run_in_threadpool(_lookup, request.app.state.db, key_hash)
-        cache.put(key_hash, principal)
+        principal = await run_in_threadpool(load_principal, request.app.state.db, cache, key_hash)
     return principal
 
 

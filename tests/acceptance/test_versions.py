@@ -77,19 +77,22 @@ def test_statuses_after_rollback(admin: Api, history: dict[str, Any]) -> None:
     assert acts[0].get("to_version") == 1 and acts[0].get("from_version") == 4
 
 
+# The latest activation whose valid_from <= T applies at T: the rollback to v1 (valid from
+# T1) came last, so v1 applies at every time from T1 on, where v2 and v4 applied before it
+# (tests/api/test_activation_rules.py follows the intervals through a longer history).
 @pytest.mark.parametrize(
     ("at", "version"),
     [
         (T1, 1),
         ("2025-01-15T12:00:00Z", 1),
         ("2025-01-19T23:59:59.999999Z", 1),
-        (T_MID, 4),
-        ("2025-01-20T02:00:00+02:00", 4),
-        ("2025-01-19T20:00:00-04:00", 4),
-        ("2025-02-01T00:00:00Z", 4),
-        (T2, 2),
-        ("2025-03-11T00:00:00Z", 2),  # v3 was never activated
-        ("2030-01-01T00:00:00Z", 2),
+        (T_MID, 1),
+        ("2025-01-20T02:00:00+02:00", 1),
+        ("2025-01-19T20:00:00-04:00", 1),
+        ("2025-02-01T00:00:00Z", 1),
+        (T2, 1),
+        ("2025-03-11T00:00:00Z", 1),  # v3 was never activated
+        ("2030-01-01T00:00:00Z", 1),
     ],
 )
 def test_at_resolution(reader: Api, history: dict[str, Any], at: str, version: int) -> None:
@@ -111,7 +114,7 @@ def test_at_after_activating_the_candidate(admin: Api, history: dict[str, Any]) 
     dev = history["dev"]
     assert admin.activate(dev, 3).status_code == 200
     assert _used_version(admin, dev, at="2025-03-11T00:00:00Z") == 3
-    assert _used_version(admin, dev, at="2025-02-11T00:00:00Z") == 2
+    assert _used_version(admin, dev, at="2025-02-11T00:00:00Z") == 1  # v1 until T3
     assert _used_version(admin, dev) == 3
     # activating the active version again is harmless
     r = admin.activate(dev, 3)

@@ -102,11 +102,16 @@ def test_validity_follows_at_resolution() -> None:
         _row(3, t0 + timedelta(days=60), True),
         _row(4, t0 + timedelta(days=60), True),
     ]
-    _assign_validity(rows)
-    assert rows[0].valid_until == t0 + timedelta(days=60)  # v2 was never active
-    assert rows[1].valid_until is None
-    assert rows[2].shadowed and rows[2].valid_until == rows[3].valid_from
-    assert rows[3].valid_until is None and not rows[3].shadowed
+    # v1, then v3, then v4 with the same valid_from as v3: the later activation wins.
+    claims = [(1, 1, t0), (3, 3, t0 + timedelta(days=60)), (4, 4, t0 + timedelta(days=60))]
+    timeline = _assign_validity(rows, claims)
+    assert [(p.version, p.start, p.end) for p in timeline] == [
+        (1, t0, t0 + timedelta(days=60)),
+        (4, t0 + timedelta(days=60), None),
+    ]
+    assert [p.version for p in rows[0].periods] == [1]
+    assert rows[1].periods == [] and rows[2].periods == []  # never active; claimed by v4
+    assert rows[3].periods[0].end is None
 
 
 def test_plate_table_is_laid_out_top_row_first_with_missing_nodes() -> None:

@@ -104,6 +104,8 @@ def lsq_bilinear_spline(
 
     Returns the (ny, nx, 2) table and the (ny, nx) mask of unsupported coarse nodes.
     """
+    if k == 1:
+        return _interpolating_table(lattice, rows, cols, values)
     idx_x = coarse_indices(lattice.cols, k)
     idx_y = coarse_indices(lattice.rows, k)
     nx, ny = idx_x.size, idx_y.size
@@ -120,7 +122,17 @@ def lsq_bilinear_spline(
     gram = (A.T @ W @ A).tocsc()
     support = np.asarray(abs(A).sum(axis=0)).ravel()
     unsupported = support < 1e-12
-    # Membrane penalty: differences between lattice neighbours.
+    Dm = _membrane(nx, ny)
+    lam = 1e-9 * float(gram.diagonal().mean())
+    system = (gram + lam * (Dm.T @ Dm)).tocsc()
+    solve = scipy.sparse.linalg.factorized(system)
+    rhs = A.T @ (weights[:, None] * values)
+    table = np.stack([solve(np.ascontiguousarray(rhs[:, o])) for o in range(2)], axis=1)
+    return table.reshape(ny, nx, 2), unsupported.reshape(ny, nx)
+
+
+def _membrane(nx: int, ny: int) -> scipy.sparse.csr_matrix:
+    """First differences between lattice neighbours of an ny × nx table."""
     ids = np.arange(nx * ny).reshape(ny, nx)
     pairs = np.concatenate(
         [
@@ -129,19 +141,30 @@ def lsq_bilinear_spline(
         ]
     )
     m = pairs.shape[0]
-    Dm = scipy.sparse.csr_matrix(
+    return scipy.sparse.csr_matrix(
         (
             np.concatenate([np.ones(m), -np.ones(m)]),
             (np.concatenate([np.arange(m), np.arange(m)]), pairs.T.ravel()),
         ),
         shape=(m, nx * ny),
     )
-    lam = 1e-9 * float(gram.diagonal().mean())
-    system = (gram + lam * (Dm.T @ Dm)).tocsc()
-    solve = scipy.sparse.linalg.factorized(system)
-    rhs = A.T @ (weights[:, None] * values)
-    table = np.stack([solve(np.ascontiguousarray(rhs[:, o])) for o in range(2)], axis=1)
-    return table.reshape(ny, nx, 2), unsupported.reshape(ny, nx)
+
+
+def _interpolating_table(
+    lattice: Lattice, rows: NDArray[np.int64], cols: NDArray[np.int64], values: FloatArray
+) -> tuple[FloatArray, BoolArray]:
+    """The k = 1 spline: every coarse node is a plate node, so the penalised least
+    squares interpolates the measured nodes (its λ → 0 limit, 1e−9 relative from the
+    general solve) and the membrane gives the unmeasured ones the harmonic mean of
+    their neighbours: one small solve over the unmeasured nodes only."""
+    table = np.zeros((lattice.rows, lattice.cols, 2))
+    measured = np.zeros((lattice.rows, lattice.cols), dtype=bool)
+    table[rows, cols] = values
+    measured[rows, cols] = True
+    if not measured.all():
+        for o in range(2):
+            table[..., o] = harmonic_fill(table[..., o], measured)
+    return table, ~measured
 
 
 def build_residual_table(
@@ -252,32 +275,33 @@ class PatchTable:
 
 #: Smoothing parameters tried by generalised cross-validation (log-spaced).
 GCV_LAMBDAS = np.logspace(-4.0, 8.0, 49)
-EM_TOL, EM_MAXIT = 1e-10, 500
+CG_TOL, CG_MAXIT = 1e-12, 200
 
 
-def _difference_eig(n: int) -> tuple[FloatArray, FloatArray]:
-    """Eigenvalues and vectors of DᵀD, D the second-difference matrix of n nodes."""
+def _difference_eig(n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """DᵀD, D the second-difference matrix of n nodes, with its eigenvalues and vectors."""
     D = np.diff(np.eye(n), 2, axis=0)
-    w, V = np.linalg.eigh(D.T @ D)
-    return np.clip(w, 0.0, None), V
+    P = D.T @ D
+    w, V = np.linalg.eigh(P)
+    return P, np.clip(w, 0.0, None), V
 
 
 class GridSmoother:
     """Whittaker smoothing on a rows × cols lattice, the discrete smoothing spline.
 
-    Minimises Σ (y − z)² + λ (‖D_rows z‖² + ‖D_cols z‖²) over node values z, D the
-    second differences along each axis; the penalty's null space is the bilinear
-    functions. On a complete lattice the smoother is diagonal in the tensor
+    Minimises Σ_measured (y − z)² + λ (‖D_rows z‖² + ‖D_cols z‖²) over node values z,
+    D the second differences along each axis; the penalty's null space is the
+    bilinear functions. On a complete lattice the smoother is diagonal in the tensor
     eigenbasis of the two difference matrices, so every λ costs two small products
-    and GCV(λ) = n RSS / (n − tr H)² is exact; missing nodes are filled by EM (the
-    smoothed value, iterated to the fixed point), which gives the same z as leaving
-    them out, and GCV is taken on the filled lattice with tr H scaled by the share
-    of measured nodes.
+    and GCV(λ) = n RSS / (n − tr H)² is exact. With missing nodes the system is
+    solved by conjugate gradients preconditioned with the complete-lattice smoother
+    (a few steps: the two differ only at the missing nodes), and GCV is taken on the
+    lattice filled with the solution, tr H scaled by the share of measured nodes.
     """
 
     def __init__(self, rows: int, cols: int) -> None:
-        self.wy, self.Vy = _difference_eig(rows)
-        self.wx, self.Vx = _difference_eig(cols)
+        self.Py, self.wy, self.Vy = _difference_eig(rows)
+        self.Px, self.wx, self.Vx = _difference_eig(cols)
         self.penalty = self.wy[:, None] + self.wx[None, :]
 
     def _gain(self, lam: float) -> FloatArray:
@@ -286,26 +310,53 @@ class GridSmoother:
     def _apply(self, y: FloatArray, lam: float) -> FloatArray:
         return self.Vy @ (self._gain(lam) * (self.Vy.T @ y @ self.Vx)) @ self.Vx.T
 
-    def _fill(self, y: FloatArray, valid: BoolArray, lam: float) -> FloatArray:
-        z = np.where(valid, y, 0.0)
+    def _solve(self, y: FloatArray, valid: BoolArray, lam: float) -> FloatArray:
+        """The smoothed node values z at every node (measured or not)."""
+        b = np.where(valid, y, 0.0)
+        z = self._apply(b, lam)
         if valid.all():
             return z
-        for _ in range(EM_MAXIT):
-            nz = self._apply(np.where(valid, y, z), lam)
-            done = np.max(np.abs(nz - z)[~valid]) <= EM_TOL * (1.0 + np.max(np.abs(nz)))
-            z = nz
-            if done:
-                break
-        return np.where(valid, y, z)
+        w = valid.astype(np.float64)
 
-    def _gcv_lambda(self, y: FloatArray, share: float) -> tuple[float, float, float]:
-        """(λ, GCV, effective degrees of freedom) minimising GCV on a complete lattice."""
+        def matvec(v: FloatArray) -> FloatArray:
+            return w * v + lam * (self.Py @ v + v @ self.Px)
+
+        r = b - matvec(z)
+        pre = self._apply(r, lam)
+        p = pre
+        rz = float(np.sum(r * pre))
+        limit = CG_TOL * max(float(np.linalg.norm(b)), 1e-300)
+        for _ in range(CG_MAXIT):
+            if float(np.linalg.norm(r)) <= limit:
+                break
+            ap = matvec(p)
+            alpha = rz / float(np.sum(p * ap))
+            z = z + alpha * p
+            r = r - alpha * ap
+            pre = self._apply(r, lam)
+            rz_new = float(np.sum(r * pre))
+            p = pre + (rz_new / rz) * p
+            rz = rz_new
+        return z
+
+    def _gcv_lambda(self, y: FloatArray, valid: BoolArray) -> tuple[float, float, float]:
+        """(λ, GCV, effective degrees of freedom) minimising GCV over the measured nodes.
+
+        Missing nodes are filled first by the membrane (the harmonic mean of their
+        neighbours, independent of λ), which keeps every λ one product in the
+        eigenbasis; tr H is scaled by the share of measured nodes.
+        """
         coeffs = self.Vy.T @ y @ self.Vx
-        n = y.size
+        n = int(valid.sum())
+        share = n / valid.size
         best = (np.inf, np.inf, 0.0)
         for lam in GCV_LAMBDAS:
             g = self._gain(float(lam))
-            rss = float(np.sum(((1.0 - g) * coeffs) ** 2))
+            if valid.all():
+                rss = float(np.sum(((1.0 - g) * coeffs) ** 2))
+            else:
+                fitted = self.Vy @ (g * coeffs) @ self.Vx.T
+                rss = float(np.sum((y - fitted)[valid] ** 2))
             edf = float(g.sum()) * share
             # An interpolating λ (edf → n) has GCV → 0/0: never a choice.
             score = n * rss / (n - edf) ** 2 if n - edf >= 1.0 else np.inf
@@ -315,15 +366,20 @@ class GridSmoother:
 
     def smooth(self, y: FloatArray, valid: BoolArray) -> tuple[FloatArray, dict[str, float]]:
         """Smoothed node values of one output (rows, cols), and the chosen smoothing."""
-        share = float(valid.mean())
-        filled = np.where(valid, y, 0.0)
-        lam, score, edf = self._gcv_lambda(filled, share)
-        if not valid.all():
-            for _ in range(3):  # refill at the chosen λ, then choose again
-                filled = self._fill(y, valid, lam)
-                lam, score, edf = self._gcv_lambda(filled, share)
-        z = self._apply(filled, lam)
-        return z, {"lambda": lam, "gcv": score, "edf": edf}
+        filled = y if valid.all() else harmonic_fill(y, valid)
+        lam, score, edf = self._gcv_lambda(filled, valid)
+        return self._solve(y, valid, lam), {"lambda": lam, "gcv": score, "edf": edf}
+
+
+def harmonic_fill(y: FloatArray, valid: BoolArray) -> FloatArray:
+    """(rows, cols) values with the missing nodes given the membrane's harmonic values."""
+    rows, cols = y.shape
+    flat = np.where(valid, y, 0.0).ravel()
+    out, known = np.flatnonzero(~valid.ravel()), np.flatnonzero(valid.ravel())
+    lap = (_membrane(cols, rows).T @ _membrane(cols, rows)).tocsr()
+    rhs = -(lap[out][:, known] @ flat[known])
+    flat[out] = scipy.sparse.linalg.spsolve(lap[out][:, out].tocsc(), rhs)
+    return flat.reshape(rows, cols)
 
 
 def spline_table(lattice: Lattice, valid: BoolArray, residuals: FloatArray) -> PatchTable:
