@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request
@@ -21,8 +20,9 @@ from app.calibrations.schemas import (
 from app.core.db import ReadSession, WriteSession
 from app.core.errors import AppError
 from app.core.idempotency import Idempotency
+from app.core.inputs import MAX_DB_INT, parse_query_time, to_utc
 from app.core.openapi import problems
-from app.core.pagination import decode_cursor, encode_cursor
+from app.core.pagination import decode_int_cursor, encode_cursor
 from app.core.responses import cached_response, json_response
 from app.devices import service as devices
 from app.grids import service as grids
@@ -43,6 +43,16 @@ IDEMPOTENCY_HEADER = {
         }
     ]
 }
+TIME_QUERY = "RFC 3339 time with a zone, or a date (midnight UTC)"
+
+
+def existing_version(device_id: str, version: int) -> int:
+    """404 for a version beyond what a database column holds: no calibration has it."""
+    if version > MAX_DB_INT:
+        raise AppError(404, f"device {device_id!r} has no calibration version {version}")
+    return version
+
+
 REPORT_EXAMPLE = {
     **CALIBRATION_EXAMPLE,
     "report": {
@@ -50,19 +60,6 @@ REPORT_EXAMPLE = {
         "forward": {"unit": "um", "figures": {"s_R": 1.06, "R_max": 3.1, "R_max_at": [0, 38]}},
     },
 }
-
-
-def _plain_cursor(cursor: str | None) -> int | None:
-    value = decode_cursor(cursor)
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise AppError(
-            422,
-            f"cursor {cursor!r} is not a cursor returned by this list",
-            errors=[{"field": "query.cursor", "message": "malformed cursor"}],
-        )
-    return value
 
 
 @router.post(
@@ -81,6 +78,8 @@ async def create_calibration(
     principal: Operator,
 ) -> Response:
     """Fit a stored plate measurement with the profile plus overrides."""
+    if body.valid_from is not None and body.valid_from.tzinfo is not None:
+        to_utc(body.valid_from, "valid_from")
     idem = Idempotency(request, principal, await request.body())
     return await run_in_threadpool(
         workflow.fit_grid,
@@ -92,7 +91,6 @@ async def create_calibration(
         activate=body.activate,
         valid_from=body.valid_from,
         actor=principal.key_id,
-        role=principal.role,
         idem=idem,
     )
 
@@ -103,28 +101,26 @@ def list_calibrations(
     session: ReadSession,
     _: Reader,
     status: Annotated[str | None, Query(description="active|superseded|rejected|candidate")] = None,
-    since: Annotated[datetime | None, Query(description="created_at ≥ since (RFC 3339)")] = None,
-    until: Annotated[datetime | None, Query(description="created_at ≤ until (RFC 3339)")] = None,
+    since: Annotated[
+        str | None, Query(description=f"created_at ≥ since: {TIME_QUERY}", examples=["2025-03-01"])
+    ] = None,
+    until: Annotated[
+        str | None,
+        Query(description=f"created_at ≤ until: {TIME_QUERY}", examples=["2025-03-01T12:00:00Z"]),
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     cursor: Annotated[str | None, Query()] = None,
 ) -> Response:
     """The device's calibration history, newest first."""
     devices.get_device(session, device_id)
-    for name, value in (("since", since), ("until", until)):
-        if value is not None and value.tzinfo is None:
-            raise AppError(
-                422,
-                f"query parameter {name} must include a time zone (e.g. 'Z')",
-                errors=[{"field": f"query.{name}", "message": "time zone missing"}],
-            )
     rows = service.list_calibrations(
         session,
         device_id,
         status=status,
-        since=since,
-        until=until,
+        since=parse_query_time("since", since),
+        until=parse_query_time("until", until),
         limit=limit,
-        before_version=_plain_cursor(cursor),
+        before_version=decode_int_cursor(cursor),
     )
     nxt = encode_cursor(rows[-1].version) if len(rows) == limit else None
     return json_response({"items": [service.read_dict(c) for c in rows], "next": nxt})
@@ -142,6 +138,7 @@ def get_calibration(
     device_id: str, version: int, request: Request, session: ReadSession, _: Reader
 ) -> Response:
     """One calibration: resolved parameters, status, validity, summary and full report."""
+    version = existing_version(device_id, version)
     calibration = service.get_calibration(session, device_id, version, with_report=True)
     return cached_response(
         request,
@@ -175,6 +172,7 @@ def get_model(
 ) -> Response:
     """The exported model: load it with app.numerics.serialize.load_model(body["model"])."""
     device = devices.get_device(session, device_id)
+    version = existing_version(device_id, version)
     calibration = service.get_calibration(session, device_id, version, with_model=True)
     return cached_response(
         request,
@@ -219,6 +217,7 @@ def get_plot(
         raise AppError(
             404, f"no plot {filename!r}; plots are {{{', '.join(PLOT_KINDS)}}}.svg or .png"
         )
+    version = existing_version(device_id, version)
     calibration = service.get_calibration(session, device_id, version)
     etag = f'"{calibration.content_hash[:32]}-{kind}-{fmt}"'
     plots = request.app.state.plots
@@ -245,17 +244,21 @@ def get_plot(
 def activate_calibration(
     device_id: str,
     version: int,
+    request: Request,
     session: WriteSession,
     principal: Admin,
     force: Annotated[bool, Query(description="Also activate a rejected calibration.")] = False,
 ) -> Response:
-    """Make this version the active one (rollback included): it applies from its valid_from on,
-    and the answer lists the periods it now covers and those it took over; audited."""
-    done = service.activate_version(session, device_id, version, actor=principal.key_id, force=force)
-    return json_response(done.to_dict())
+    """Make this version the active one (rollback included); recorded in the audit log."""
+    version = existing_version(device_id, version)
+    devices.lock_device(session, device_id)
+    calibration = service.activate(session, device_id, version, actor=principal.key_id, force=force)
+    request.app.state.resolver.forget_active(device_id)
+    return json_response(service.read_dict(calibration))
 
 
 def _loaded_model(session: Any, device_id: str, version: int) -> Any:
+    version = existing_version(device_id, version)
     calibration = service.get_calibration(session, device_id, version, with_model=True)
     return model_from_dict(calibration.model)
 
@@ -313,9 +316,13 @@ def get_drift(
     },
 )
 def post_selection(
-    device_id: str, body: SelectionRequest, read: ReadSession, _: Operator
+    device_id: str, body: SelectionRequest, request: Request, read: ReadSession, _: Operator
 ) -> Response:
     """The held-out selection table for a stored plate (nothing is stored)."""
+    cap = request.app.state.settings.max_selection_candidates
+    if body.candidates is not None and len(body.candidates) > cap:
+        message = f"at most {cap} candidates per selection, got {len(body.candidates)}"
+        raise AppError(422, message, errors=[{"field": "candidates", "message": message}])
     params = workflow.device_params(read, device_id, body.params)
     measurement = grids.measurement_of(
         grids.get_grid(read, device_id, body.grid_id, with_data=True)

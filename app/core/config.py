@@ -40,6 +40,38 @@ class Settings(BaseSettings):
     max_batch_points: int = Field(
         default=2_000_000, ge=1, description="Largest transform batch, in points (413)."
     )
+    max_json_batch_points: int = Field(
+        default=500_000,
+        ge=1,
+        description="Largest transform batch sent as JSON, in points (413): parsed into "
+        "Python lists, a JSON point costs ~130 bytes (binary and .npy: 16).",
+    )
+    max_json_body_bytes: int = Field(
+        default=1024 * 1024,
+        ge=1024,
+        description="Largest JSON body of the small endpoints (devices, keys, fits, "
+        "selection): parsed into Python objects, a JSON body costs up to ~20× its size (413).",
+    )
+    max_plate_nodes: int = Field(
+        default=50_000,
+        ge=4,
+        description="Largest plate (rows × cols) an upload may declare (422).",
+    )
+    max_plate_samples: int = Field(
+        default=250_000,
+        ge=4,
+        description="Largest upload in node measurements: rows × cols × repetitions (422).",
+    )
+    min_measured_fraction: float = Field(
+        default=0.25,
+        ge=0.0,
+        le=1.0,
+        description="Each repetition of an upload must measure at least this fraction of "
+        "the plate's nodes (a 1000 × 1000 plate with 10 measured nodes is refused).",
+    )
+    max_selection_candidates: int = Field(
+        default=64, ge=1, description="Most candidates in one POST /selection (422)."
+    )
     active_cache_seconds: float = Field(
         default=2.0,
         ge=0.0,

@@ -18,6 +18,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
+from starlette.routing import Match
 
 from app.numerics.errors import CalibrationError, OutOfDomainError
 
@@ -105,18 +106,35 @@ def _loc_to_field(loc: Sequence[Any]) -> str:
     return ".".join(parts)
 
 
-def validation_errors(exc: RequestValidationError) -> tuple[str, list[dict[str, Any]]]:
-    """Summarise FastAPI's validation errors: one detail line, one entry per field."""
+def validation_errors(exc: RequestValidationError) -> tuple[int, str, list[dict[str, Any]]]:
+    """Summarise FastAPI's validation errors: the status, one detail line, one entry per
+    field. A body that is not JSON is a 400 (ServiceRoute parses bodies first, so this is
+    only a fallback)."""
     items: list[dict[str, Any]] = []
     for err in exc.errors():
         if err.get("type") == "json_invalid":
             ctx = err.get("ctx") or {}
             message = f"request body is not valid JSON: {ctx.get('error', 'parse error')}"
-            return message, [{"field": "body", "message": message}]
+            return 400, message, [{"field": "body", "message": message}]
         field = _loc_to_field(err.get("loc", ()))
         items.append({"field": field or "body", "message": err.get("msg", "invalid")})
     fields = ", ".join(i["field"] for i in items)
-    return f"invalid request: {fields}", items
+    return 422, f"invalid request: {fields}", items
+
+
+HTTP_METHODS = ("DELETE", "GET", "HEAD", "OPTIONS", "PATCH", "POST", "PUT")
+
+
+def allowed_methods(request: Request) -> str:
+    """Every method some route takes on this path (Starlette names only the first route's):
+    each method is tried against the routes, included routers too."""
+    routes = request.app.router.routes
+    allowed = []
+    for method in HTTP_METHODS:
+        scope = {**request.scope, "method": method}
+        if any(route.matches(scope)[0] == Match.FULL for route in routes):
+            allowed.append(method)
+    return ", ".join(allowed)
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -142,26 +160,30 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> Response:
-        detail, items = validation_errors(exc)
-        return problem_response(422, detail, instance=request.url.path, errors=items)
+        status, detail, items = validation_errors(exc)
+        return problem_response(status, detail, instance=request.url.path, errors=items)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
         detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
+        headers = dict(exc.headers) if exc.headers else {}
         if exc.status_code == 404 and detail == "Not Found":
             detail = f"no route matches {request.method} {request.url.path}"
         elif exc.status_code == 405:
             detail = f"method {request.method} is not allowed on {request.url.path}"
+            headers["Allow"] = allowed_methods(request)
         return problem_response(
-            exc.status_code,
-            detail,
-            instance=request.url.path,
-            headers=dict(exc.headers) if exc.headers else None,
+            exc.status_code, detail, instance=request.url.path, headers=headers or None
         )
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> Response:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
+        # Starlette re-raises the error after this answer, and uvicorn then closes the
+        # connection: say so, or a keep-alive client would send its next request into it.
         return problem_response(
-            500, "internal error; the request was not applied", instance=request.url.path
+            500,
+            "internal error; the request was not applied",
+            instance=request.url.path,
+            headers={"Connection": "close"},
         )

@@ -1,7 +1,9 @@
 """Pure ASGI middleware (no BaseHTTPMiddleware: it costs ~50 µs a request).
 
 * :class:`BodyLimitMiddleware`: 413 problem for bodies above ``max_body_bytes``, from
-  Content-Length up front or while streaming.
+  Content-Length up front or while streaming; and, before routing, 404/422 for a NUL
+  character in the path or the query (no resource has one, and PostgreSQL cannot even
+  compare a string holding one).
 * :class:`ObservabilityMiddleware`: Prometheus counts and latencies by route
   template, and one structured access-log line per request.
 """
@@ -12,10 +14,12 @@ import logging
 import time
 from functools import cache
 from typing import Any
+from urllib.parse import parse_qsl
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.core.errors import problem_response
+from app.core.inputs import NUL_MESSAGE
 from app.core.metrics import REQUEST_SECONDS, REQUESTS
 
 access_log = logging.getLogger("app.access")
@@ -37,6 +41,25 @@ def too_large(limit: int, size: int | None) -> Any:
     return problem_response(413, f"request body {shown}exceeds the limit of {limit} bytes")
 
 
+def nul_problem(scope: Scope) -> Any:
+    """The problem for a NUL character in the path or the query, or None."""
+    path = scope["path"]
+    if "\x00" in path:
+        shown = path.replace("\x00", "%00")
+        return problem_response(404, f"no resource has a NUL character in its path: {shown}")
+    query: bytes = scope.get("query_string", b"")
+    if b"%00" in query or b"\x00" in query:
+        pairs = parse_qsl(query.decode("latin-1"), keep_blank_values=True)
+        name = next((k for k, v in pairs if "\x00" in k or "\x00" in v), "?")
+        field = f"query.{name.replace(chr(0), '%00')}"
+        return problem_response(
+            422,
+            f"query parameter {name.replace(chr(0), '%00')!r} {NUL_MESSAGE}",
+            errors=[{"field": field, "message": NUL_MESSAGE}],
+        )
+    return None
+
+
 class BodyTooLargeError(Exception):
     pass
 
@@ -50,6 +73,11 @@ class BodyLimitMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        if "\x00" in scope["path"] or b"%00" in scope.get("query_string", b""):
+            problem = nul_problem(scope)
+            if problem is not None:
+                await problem(scope, receive, send)
+                return
         for name, value in scope["headers"]:
             if name == b"content-length":
                 try:

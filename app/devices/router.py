@@ -9,7 +9,7 @@ from app.auth.deps import Admin, Reader
 from app.auth.routing import ServiceRoute
 from app.core.db import ReadSession, WriteSession
 from app.core.openapi import problems
-from app.core.pagination import decode_cursor, encode_cursor
+from app.core.pagination import decode_int_cursor, decode_str_cursor, encode_cursor
 from app.devices import service
 from app.devices.schemas import (
     AuditEventRead,
@@ -38,9 +38,7 @@ def list_devices(
     session: ReadSession, _: Reader, limit: Limit = 100, cursor: Cursor = None
 ) -> DeviceList:
     """List devices by id, with their active versions."""
-    after = decode_cursor(cursor)
-    if after is not None and not isinstance(after, str):
-        after = str(after)
+    after = decode_str_cursor(cursor)
     devices = service.list_devices(session, limit=limit, after=after)
     active = service.active_versions(session, [d.id for d in devices])
     items = [service.to_read(d, active.get(d.id)) for d in devices]
@@ -70,9 +68,8 @@ def device_audit(
 ) -> AuditList:
     """The device's audit log (profile changes, activations), newest first."""
     service.get_device(session, device_id)
-    before = decode_cursor(cursor)
     events = audit.list_for_device(
-        session, device_id, limit=limit, before_id=int(before) if before is not None else None
+        session, device_id, limit=limit, before_id=decode_int_cursor(cursor)
     )
     nxt = encode_cursor(events[-1].id) if len(events) == limit else None
     return AuditList(items=[AuditEventRead.model_validate(e) for e in events], next=nxt)

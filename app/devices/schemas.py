@@ -1,9 +1,9 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
 
 SLUG = r"^[a-z0-9][a-z0-9._-]{0,63}$"
 
@@ -41,9 +41,17 @@ class DevicePatch(BaseModel):
         json_schema_extra={"examples": [{"profile": {"preset": "realtime", "max_r_max_um": 5}}]},
     )
 
-    name: str | None = Field(default=None, min_length=1, max_length=200)
-    description: str | None = Field(default=None, max_length=10_000)
-    profile: dict[str, Any] | None = Field(default=None, description="Replaces the profile.")
+    # Absent means unchanged; null is refused (service), so the schema does not offer it.
+    name: Annotated[
+        str | None, WithJsonSchema({"type": "string", "minLength": 1, "maxLength": 200})
+    ] = Field(default=None, min_length=1, max_length=200)
+    description: Annotated[str | None, WithJsonSchema({"type": "string", "maxLength": 10_000})] = (
+        Field(default=None, max_length=10_000)
+    )
+    profile: Annotated[
+        dict[str, Any] | None,
+        WithJsonSchema({"type": "object", "additionalProperties": True}),
+    ] = Field(default=None, description="Replaces the profile.")
 
 
 class DeviceRead(BaseModel):

@@ -13,11 +13,19 @@ from app.core.db import ReadSession, WriteSession
 from app.core.errors import AppError
 from app.core.idempotency import Idempotency
 from app.core.openapi import problems
-from app.core.pagination import decode_cursor, encode_cursor
+from app.core.pagination import decode_str_cursor, encode_cursor
 from app.core.responses import cached_response, json_response
 from app.devices import service as devices
 from app.grids import parsing, service
-from app.grids.schemas import MEASURED_EXAMPLE, PLATE_EXAMPLE, GridList, GridRead, GridUpload
+from app.grids.schemas import (
+    MEASURED_EXAMPLE,
+    NOTE_MAX_LENGTH,
+    OPERATOR_MAX_LENGTH,
+    PLATE_EXAMPLE,
+    GridList,
+    GridRead,
+    GridUpload,
+)
 
 router = APIRouter(prefix="/v1/devices/{device_id}/grids", tags=["grids"], route_class=ServiceRoute)
 
@@ -54,6 +62,29 @@ UPLOAD_OPENAPI: dict[str, Any] = {
             ("step_x", "number"),
             ("step_y", "number"),
         )
+    ]
+    + [
+        {
+            "name": "measured_at",
+            "in": "query",
+            "required": False,
+            "schema": {"type": "string", "format": "date-time"},
+            "description": "CSV uploads only: when the plate was measured (RFC 3339).",
+        },
+        {
+            "name": "operator",
+            "in": "query",
+            "required": False,
+            "schema": {"type": "string", "maxLength": OPERATOR_MAX_LENGTH},
+            "description": "CSV uploads only: who measured the plate.",
+        },
+        {
+            "name": "note",
+            "in": "query",
+            "required": False,
+            "schema": {"type": "string", "maxLength": NOTE_MAX_LENGTH},
+            "description": "CSV uploads only: a note.",
+        },
     ]
     + [
         {
@@ -95,11 +126,12 @@ UPLOAD_OPENAPI: dict[str, Any] = {
 
 def _parser(request: Request, body: bytes) -> Any:
     content_type = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
+    limits = parsing.UploadLimits.of(request.app.state.settings)
     if content_type == "application/json":
-        return lambda: parsing.parse_json_upload(body)
+        return lambda: parsing.parse_json_upload(body, limits)
     if content_type == "text/csv":
         query = dict(request.query_params)
-        return lambda: parsing.parse_csv_upload(body, query)
+        return lambda: parsing.parse_csv_upload(body, query, limits)
     raise AppError(
         415,
         f"unsupported Content-Type {content_type or 'none'!r}; send application/json or text/csv",
@@ -137,7 +169,6 @@ async def upload_grid(
         fit=fit,
         activate=activate,
         actor=principal.key_id,
-        role=principal.role,
         idem=idem,
     )
 
@@ -152,10 +183,7 @@ def list_grids(
 ) -> Response:
     """List a device's plate measurements, newest first (without raw data)."""
     devices.get_device(session, device_id)
-    before = decode_cursor(cursor)
-    grids = service.list_grids(
-        session, device_id, limit=limit, before=str(before) if before is not None else None
-    )
+    grids = service.list_grids(session, device_id, limit=limit, before=decode_str_cursor(cursor))
     items = [service.to_read(g).model_dump(mode="json", exclude={"measured"}) for g in grids]
     nxt = encode_cursor(grids[-1].id) if len(grids) == limit else None
     return json_response({"items": items, "next": nxt})

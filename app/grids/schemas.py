@@ -5,6 +5,9 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+#: The same limits for JSON and CSV uploads (the CSV's come in the query).
+OPERATOR_MAX_LENGTH = 200
+NOTE_MAX_LENGTH = 10_000
 PLATE_EXAMPLE: dict[str, Any] = {"rows": 3, "cols": 3, "step_x": 10.0, "step_y": 10.0}
 MEASURED_EXAMPLE: list[Any] = [
     [[-10.01, -9.98], [0.02, -10.0], [10.0, -10.02]],
@@ -43,8 +46,8 @@ class GridUpload(BaseModel):
     plate: PlateIn
     measured: Any = Field(description="(ℓ, rows, cols, 2) nested lists, null at missing nodes.")
     measured_at: datetime | None = Field(default=None, description="RFC 3339, with a zone.")
-    operator: str | None = Field(default=None, max_length=200)
-    note: str | None = Field(default=None, max_length=10_000)
+    operator: str | None = Field(default=None, max_length=OPERATOR_MAX_LENGTH)
+    note: str | None = Field(default=None, max_length=NOTE_MAX_LENGTH)
 
 
 class GridRead(BaseModel):

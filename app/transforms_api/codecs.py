@@ -18,6 +18,7 @@ import numpy as np
 import orjson
 
 from app.core.errors import AppError
+from app.core.inputs import json_error
 
 JSON = "application/json"
 OCTET = "application/octet-stream"
@@ -60,7 +61,7 @@ def loads(body: bytes) -> Any:
     try:
         return orjson.loads(body)
     except orjson.JSONDecodeError as exc:
-        raise AppError(400, f"request body is not valid JSON: {exc}") from None
+        raise json_error(body, exc) from None
     finally:
         if pause:
             gc.enable()
@@ -87,6 +88,25 @@ def _coordinate(data: dict[str, Any], name: str) -> float:
 def check_batch_size(n: int, limit: int) -> None:
     if n > limit:
         raise AppError(413, f"batch of {n} points exceeds the limit of {limit} points")
+
+
+def check_json_batch_bytes(body: bytes, limit: int) -> None:
+    """413 before parsing for a JSON body holding more than ``limit`` points could.
+
+    Parsed, every JSON list costs ~64 bytes and every number ~32: ``[[],[],…]`` grows
+    ~20-fold, so the limit on points is checked on the raw bytes first. A batch of N
+    pairs holds N + 1 lists and 2N − 1 commas outside the pairs' own; extra commas or
+    brackets beyond that are not a batch of at most ``limit`` points.
+    """
+    if len(body) <= GC_PAUSE_BYTES:
+        return
+    lists = body.count(b"[")
+    if lists > limit + 1:
+        raise AppError(
+            413, f"batch of at least {lists - 1} points exceeds the limit of {limit} points"
+        )
+    if body.count(b",") > 2 * limit + 16:
+        raise AppError(413, f"JSON body holds more values than a batch of {limit} points")
 
 
 def only_numbers(body: bytes, data: dict[str, Any]) -> bool:
@@ -194,16 +214,37 @@ def binary_points(body: bytes, limit: int) -> np.ndarray:
     return arr
 
 
-def npy_points(body: bytes, limit: int) -> np.ndarray:
+def npy_header(body: bytes) -> tuple[tuple[int, ...], bool, np.dtype[Any], int]:
+    """(shape, fortran_order, dtype, offset of the data) from a ``.npy`` header, read
+    without allocating anything."""
+    stream = io.BytesIO(body)
     try:
-        arr = np.load(io.BytesIO(body), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
+        version = np.lib.format.read_magic(stream)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(stream)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(stream)
+        else:
+            raise ValueError(f"unsupported .npy version {version[0]}.{version[1]}")
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError) as exc:
         raise AppError(422, f"body is not a valid .npy array: {exc}") from None
-    if arr.ndim != 2 or arr.shape[1] != 2 or arr.dtype.kind not in "fiu":
+    return tuple(int(n) for n in shape), bool(fortran), dtype, stream.tell()
+
+
+def npy_points(body: bytes, limit: int) -> np.ndarray:
+    shape, fortran, dtype, offset = npy_header(body)
+    if len(shape) != 2 or shape[1] != 2 or dtype.kind not in "fiu" or dtype.hasobject:
+        raise AppError(422, f".npy array must be (N, 2) numbers, got shape {shape} dtype {dtype}")
+    check_batch_size(shape[0], limit)
+    expected = shape[0] * 2 * dtype.itemsize
+    if len(body) - offset != expected:
         raise AppError(
-            422, f".npy array must be (N, 2) numbers, got shape {arr.shape} dtype {arr.dtype}"
+            422,
+            f".npy header declares shape {shape} of {dtype} ({expected} bytes of data), "
+            f"but the body holds {len(body) - offset} bytes after the header",
         )
-    check_batch_size(arr.shape[0], limit)
+    flat = np.frombuffer(body, dtype=dtype, count=2 * shape[0], offset=offset)
+    arr = flat.reshape(shape, order="F" if fortran else "C")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
     check_finite(arr)
     return arr

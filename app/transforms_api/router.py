@@ -22,6 +22,7 @@ from starlette.routing import Match, Route
 from starlette.types import Scope
 
 from app.auth.deps import authenticate, check_role
+from app.core.inputs import check_query_names
 from app.core.metrics import POINTS, TRANSFORMS
 from app.core.openapi import problems
 from app.numerics.errors import OutOfDomainError
@@ -31,6 +32,7 @@ from app.transforms_api.cache import LoadedCalibration
 from app.transforms_api.service import (
     Selector,
     cached,
+    is_accepted,
     parse_inverse_mode,
     parse_policy,
     parse_selector,
@@ -39,6 +41,10 @@ from app.transforms_api.service import (
 
 JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 NAMES = {"forward": (("u", "v"), ("x", "y")), "inverse": (("x", "y"), ("u", "v"))}
+QUERY_NAMES = {
+    "forward": ("version", "at", "extrapolation"),
+    "inverse": ("version", "at", "extrapolation", "inverse"),
+}
 
 
 @cache
@@ -98,11 +104,13 @@ def single_response(
         if policy == "nan":
             a = b = float("nan")
     out_a, out_b = NAMES[direction][1]
+    accepted = is_accepted(entry)
     body: dict[str, Any] = {
         out_a: a,
         out_b: b,
         "device": entry.device_id,
         "version": entry.version,
+        "accepted": accepted,
         "in_domain": in_domain,
     }
     if not_converged:
@@ -110,7 +118,10 @@ def single_response(
     return Response(
         orjson.dumps(body, option=JSON_OPTIONS),
         media_type=codecs.JSON,
-        headers={"X-Calibration-Version": str(entry.version)},
+        headers={
+            "X-Calibration-Version": str(entry.version),
+            "X-Calibration-Accepted": "true" if accepted else "false",
+        },
     )
 
 
@@ -130,6 +141,7 @@ async def compute(
 def batch_headers(entry: LoadedCalibration, res: TransformResult) -> dict[str, str]:
     return {
         "X-Calibration-Version": str(entry.version),
+        "X-Calibration-Accepted": "true" if is_accepted(entry) else "false",
         "X-Out-Of-Domain-Count": str(int(res.out_of_domain.sum())),
         "X-Not-Converged-Count": str(int(res.not_converged.sum())),
     }
@@ -140,6 +152,8 @@ async def transform(request: Request, device_id: str, direction: str) -> Respons
     check_role(principal, "reader")
     settings = request.app.state.settings
     query = request.query_params
+    if query:
+        check_query_names(query.keys(), QUERY_NAMES[direction])
     selector = parse_selector(query.get("version"), query.get("at"))
     exact = parse_inverse_mode(query.get("inverse")) if direction == "inverse" else None
     media = codecs.media_type(request.headers.get("content-type"))
@@ -150,6 +164,8 @@ async def transform(request: Request, device_id: str, direction: str) -> Respons
     transform_counter(direction, media).inc()
 
     if media == codecs.JSON:
+        limit = min(limit, settings.max_json_batch_points)
+        codecs.check_json_batch_bytes(body, limit)
         parsed = codecs.json_points(codecs.loads(body), NAMES[direction][0], limit, body)
         if isinstance(parsed, codecs.SinglePoint):
             points_counter(direction).inc()
@@ -175,6 +191,7 @@ async def transform(request: Request, device_id: str, direction: str) -> Respons
         "points": res.points,
         "device": entry.device_id,
         "version": entry.version,
+        "accepted": is_accepted(entry),
         "out_of_domain": np.flatnonzero(res.out_of_domain),
     }
     if res.not_converged.any():
@@ -185,12 +202,20 @@ async def transform(request: Request, device_id: str, direction: str) -> Respons
 def _openapi(direction: str) -> dict[str, Any]:
     (a, b), (x, y) = NAMES[direction]
     single_in = {a: 12.5, b: -3.25}
-    single_out = {x: 12.4987, y: -3.2511, "device": "scanner-1", "version": 3, "in_domain": True}
+    single_out = {
+        x: 12.4987,
+        y: -3.2511,
+        "device": "scanner-1",
+        "version": 3,
+        "accepted": True,
+        "in_domain": True,
+    }
     batch_in = {"points": [[12.5, -3.25], [0.0, 0.0]]}
     batch_out = {
         "points": [[12.4987, -3.2511], [0.0002, -0.0001]],
         "device": "scanner-1",
         "version": 3,
+        "accepted": True,
         "out_of_domain": [],
     }
     params = [
@@ -262,7 +287,9 @@ def _openapi(direction: str) -> dict[str, Any]:
         "responses": {
             "200": {
                 "description": "Transformed points; headers X-Calibration-Version, "
-                "X-Out-Of-Domain-Count on batches.",
+                "X-Calibration-Accepted (false: the calibration failed its profile's "
+                "acceptance thresholds, served because version= asked for it or an admin "
+                "forced it), X-Out-Of-Domain-Count on batches.",
                 "content": {
                     "application/json": {
                         "examples": {
@@ -327,7 +354,7 @@ def openapi_paths() -> dict[str, Any]:
     for direction, endpoint in ENDPOINTS.items():
         doc = (endpoint.__doc__ or "").strip()
         spec = _openapi(direction)
-        errors = {str(k): v for k, v in problems(401, 403, 404, 413, 415, 422).items()}
+        errors = {str(k): v for k, v in problems(400, 401, 403, 404, 413, 415, 422).items()}
         operation = {
             "tags": ["transforms"],
             "summary": doc.rstrip("."),

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 
 from sqlalchemy import select
@@ -13,6 +13,7 @@ from app.calibrations.core import model_from_dict
 from app.calibrations.models import Calibration
 from app.core.db import Database
 from app.core.errors import AppError
+from app.core.inputs import parse_positive_int, parse_query_time
 from app.devices import service as devices
 from app.transforms_api.cache import LoadedCalibration, ModelCache, ResolverCache
 
@@ -25,6 +26,22 @@ class Selector:
 
     version: int | None = None
     at: datetime | None = None
+    #: A ``version=`` beyond every database's integer range (as given): no calibration has it.
+    impossible: str | None = None
+
+
+@dataclass(frozen=True)
+class ServedCalibration(LoadedCalibration):
+    """A loaded calibration with what its answers must say about it: whether it passed the
+    profile's acceptance thresholds (immutable, like everything cached by calibration id;
+    ``version=N`` may serve a calibration that did not)."""
+
+    accepted: bool = True
+    rejection_reasons: tuple[str, ...] = field(default=())
+
+
+def is_accepted(entry: LoadedCalibration) -> bool:
+    return not isinstance(entry, ServedCalibration) or entry.accepted
 
 
 def query_error(name: str, message: str) -> AppError:
@@ -35,23 +52,12 @@ def parse_selector(version: str | None, at: str | None) -> Selector:
     if version is not None and at is not None:
         raise query_error("version", "give either version or at, not both")
     if version is not None:
-        if not version.isdigit() or int(version) < 1:
-            raise query_error(
-                "version", f"query parameter version must be a positive integer, got {version!r}"
-            )
-        return Selector(version=int(version))
+        number = parse_positive_int("version", version)
+        if number is None:
+            return Selector(impossible=version if len(version) <= 40 else f"{version[:40]}…")
+        return Selector(version=number)
     if at is not None:
-        try:
-            moment = datetime.fromisoformat(at)
-        except ValueError:
-            moment = None
-        if moment is None or moment.tzinfo is None:
-            raise query_error(
-                "at",
-                f"query parameter at must be an RFC 3339 time with a zone "
-                f"(e.g. 2025-03-01T12:00:00Z), got {at!r}",
-            )
-        return Selector(at=moment)
+        return Selector(at=parse_query_time("at", at))
     return Selector()
 
 
@@ -77,6 +83,11 @@ def parse_inverse_mode(value: str | None) -> bool | None:
 
 
 def _pick(session: Session, device_id: str, selector: Selector) -> Calibration:
+    if selector.impossible is not None:
+        devices.get_device(session, device_id)
+        raise AppError(
+            404, f"device {device_id!r} has no calibration version {selector.impossible}"
+        )
     if selector.version is not None:
         return calibrations.get_calibration(session, device_id, selector.version)
     if selector.at is not None:
@@ -96,28 +107,30 @@ def resolve_and_load(
     db: Database, models: ModelCache, resolver: ResolverCache, device_id: str, selector: Selector
 ) -> LoadedCalibration:
     """Resolve the selector in the database, then load the model unless cached."""
-    stamp = resolver.stamp()  # before the read: an activation committed after it wins
     with db.read_session() as session:
         calibration = _pick(session, device_id, selector)
         calibration_id, version = calibration.id, calibration.version
         if selector.version is None and selector.at is None:
-            resolver.put_active(device_id, calibration_id, stamp)
+            resolver.put_active(device_id, calibration_id)
         resolver.put_version(device_id, version, calibration_id)
         cached_entry = models.get(calibration_id)
         if cached_entry is not None:
             return cached_entry
         extrapolation = str(calibration.params.get("extrapolation", "flag"))
+        accepted, reasons = bool(calibration.accepted), tuple(calibration.rejection_reasons)
         content_hash = calibration.content_hash
         model_dict = session.scalar(
             select(Calibration.model).where(Calibration.id == calibration_id)
         )
-    entry = LoadedCalibration(
+    entry = ServedCalibration(
         calibration_id=calibration_id,
         device_id=device_id,
         version=version,
         model=model_from_dict(model_dict or {}),
         extrapolation=extrapolation,
         content_hash=content_hash,
+        accepted=accepted,
+        rejection_reasons=reasons,
     )
     models.put(entry)
     return entry
@@ -128,7 +141,7 @@ def cached(
 ) -> tuple[LoadedCalibration | None, bool]:
     """The loaded calibration without touching the database, when the caches allow it,
     and whether the active-version entry behind it is stale (to be revalidated)."""
-    if selector.at is not None:
+    if selector.at is not None or selector.impossible is not None:
         return None, False
     stale = False
     if selector.version is not None:

@@ -438,6 +438,7 @@ async def activate(device_id: str, version: int, request: Request, who: Admin) -
     await run_in_threadpool(
         _activate, request.app.state.db, device_id, version, who.principal.key_id, force
     )
+    request.app.state.resolver.forget_active(device_id)
     return RedirectResponse(
         f"/ui/devices/{device_id}/calibrations/{version}?activated=true", status_code=303
     )
@@ -445,7 +446,8 @@ async def activate(device_id: str, version: int, request: Request, who: Admin) -
 
 def _activate(db: Database, device_id: str, version: int, actor: str, force: bool) -> None:
     with db.write_session() as session:
-        calibrations.activate_version(session, device_id, version, actor=actor, force=force)
+        devices.lock_device(session, device_id)
+        calibrations.activate(session, device_id, version, actor=actor, force=force)
 
 
 @router.get("/ui/devices/{device_id}/compare")
@@ -515,12 +517,15 @@ def upload_form(device_id: str, request: Request, session: ReadSession, who: Ope
 UPLOAD_FIELDS = ("rows", "cols", "step_x", "step_y", "measured_at", "operator", "note", "activate")
 
 
-def _parser(body: bytes, filename: str, fields: Mapping[str, str]) -> Callable[[], Any]:
-    """JSON (the API's upload body) or CSV (``row,col,repeat,u,v``, plate from the form)."""
+def _parser(
+    body: bytes, filename: str, fields: Mapping[str, str], limits: parsing.UploadLimits
+) -> Callable[[], Any]:
+    """JSON (the API's upload body) or CSV (``row,col,repeat,u,v``, plate from the form),
+    with the API's limits."""
     if filename.lower().endswith(".json") or body.lstrip()[:1] in (b"{", b"["):
-        return lambda: parsing.parse_json_upload(body)
+        return lambda: parsing.parse_json_upload(body, limits)
     query = {k: v for k, v in fields.items() if v and k in UPLOAD_FIELDS[:5]}
-    return lambda: parsing.parse_csv_upload(body, query)
+    return lambda: parsing.parse_csv_upload(body, query, limits)
 
 
 def _csv_annotations(
@@ -530,8 +535,8 @@ def _csv_annotations(
     return parsing.ParsedUpload(
         parsed.measurement,
         parsed.measured_at,
-        parsed.operator or fields.get("operator") or None,
-        parsed.note or fields.get("note") or None,
+        parsed.operator or parsing.check_annotation("operator", fields.get("operator") or None),
+        parsed.note or parsing.check_annotation("note", fields.get("note") or None),
     )
 
 
@@ -547,7 +552,8 @@ async def upload(device_id: str, request: Request, who: Operator) -> Response:
             request, who, db, device_id, fields, "choose a plate file (CSV or JSON) to upload"
         )
     body = await upload_file.read()
-    parse = _parser(body, upload_file.filename, fields)
+    limits = parsing.UploadLimits.of(request.app.state.settings)
+    parse = _parser(body, upload_file.filename, fields, limits)
     activate_choice = {"yes": True, "no": False}.get(fields["activate"])
     assert who.principal is not None
     try:
@@ -586,7 +592,6 @@ def _upload(
             fit=True,
             activate=activate,
             actor=principal.key_id,
-            role=principal.role,
             idem=idem,
         )
     result: dict[str, Any] = orjson.loads(bytes(response.body))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import resource
 import signal
 import socket
 import subprocess
@@ -43,8 +44,17 @@ class Server:
                 self.kill()
 
 
-def start_server(database_url: str, log_path: Path, **env: str) -> Server:
+def start_server(
+    database_url: str, log_path: Path, *, memory_limit_bytes: int | None = None, **env: str
+) -> Server:
+    """A uvicorn process on a free port, ready; ``memory_limit_bytes`` caps its address
+    space (RLIMIT_AS), so that a memory bomb fails in the server, not the machine."""
     port = free_port()
+
+    def limit_memory() -> None:
+        if memory_limit_bytes is not None:
+            resource.setrlimit(resource.RLIMIT_AS, (memory_limit_bytes, memory_limit_bytes))
+
     environment = {
         **os.environ,
         "DATABASE_URL": database_url,
@@ -71,6 +81,7 @@ def start_server(database_url: str, log_path: Path, **env: str) -> Server:
         env=environment,
         stdout=log,
         stderr=subprocess.STDOUT,
+        preexec_fn=limit_memory if memory_limit_bytes is not None else None,
     )
     server = Server(process, f"http://127.0.0.1:{port}")
     deadline = time.monotonic() + 60
