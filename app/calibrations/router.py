@@ -91,6 +91,7 @@ async def create_calibration(
         activate=body.activate,
         valid_from=body.valid_from,
         actor=principal.key_id,
+        role=principal.role,
         idem=idem,
     )
 
@@ -244,17 +245,17 @@ def get_plot(
 def activate_calibration(
     device_id: str,
     version: int,
-    request: Request,
     session: WriteSession,
     principal: Admin,
     force: Annotated[bool, Query(description="Also activate a rejected calibration.")] = False,
 ) -> Response:
-    """Make this version the active one (rollback included); recorded in the audit log."""
+    """Make this version the active one (rollback included): it applies from its valid_from on,
+    and the answer lists the periods it now covers and those it took over; audited."""
     version = existing_version(device_id, version)
-    devices.lock_device(session, device_id)
-    calibration = service.activate(session, device_id, version, actor=principal.key_id, force=force)
-    request.app.state.resolver.forget_active(device_id)
-    return json_response(service.read_dict(calibration))
+    done = service.activate_version(
+        session, device_id, version, actor=principal.key_id, force=force
+    )
+    return json_response(done.to_dict())
 
 
 def _loaded_model(session: Any, device_id: str, version: int) -> Any:

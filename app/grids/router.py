@@ -169,6 +169,7 @@ async def upload_grid(
         fit=fit,
         activate=activate,
         actor=principal.key_id,
+        role=principal.role,
         idem=idem,
     )
 

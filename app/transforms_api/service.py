@@ -107,11 +107,12 @@ def resolve_and_load(
     db: Database, models: ModelCache, resolver: ResolverCache, device_id: str, selector: Selector
 ) -> LoadedCalibration:
     """Resolve the selector in the database, then load the model unless cached."""
+    stamp = resolver.stamp()  # before the read: an activation committed after it wins
     with db.read_session() as session:
         calibration = _pick(session, device_id, selector)
         calibration_id, version = calibration.id, calibration.version
-        if selector.version is None and selector.at is None:
-            resolver.put_active(device_id, calibration_id)
+        if selector.version is None and selector.at is None and selector.impossible is None:
+            resolver.put_active(device_id, calibration_id, stamp)
         resolver.put_version(device_id, version, calibration_id)
         cached_entry = models.get(calibration_id)
         if cached_entry is not None:

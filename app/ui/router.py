@@ -438,7 +438,6 @@ async def activate(device_id: str, version: int, request: Request, who: Admin) -
     await run_in_threadpool(
         _activate, request.app.state.db, device_id, version, who.principal.key_id, force
     )
-    request.app.state.resolver.forget_active(device_id)
     return RedirectResponse(
         f"/ui/devices/{device_id}/calibrations/{version}?activated=true", status_code=303
     )
@@ -446,8 +445,7 @@ async def activate(device_id: str, version: int, request: Request, who: Admin) -
 
 def _activate(db: Database, device_id: str, version: int, actor: str, force: bool) -> None:
     with db.write_session() as session:
-        devices.lock_device(session, device_id)
-        calibrations.activate(session, device_id, version, actor=actor, force=force)
+        calibrations.activate_version(session, device_id, version, actor=actor, force=force)
 
 
 @router.get("/ui/devices/{device_id}/compare")
@@ -592,6 +590,7 @@ def _upload(
             fit=True,
             activate=activate,
             actor=principal.key_id,
+            role=principal.role,
             idem=idem,
         )
     result: dict[str, Any] = orjson.loads(bytes(response.body))
