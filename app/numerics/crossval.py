@@ -65,6 +65,7 @@ class CrossValidation:
     rows: NDArray[np.int64]
     cols: NDArray[np.int64]
     method: str  # "closed form", "linearised" or "refit"
+    shape: tuple[int, int]  # the plate's (rows, cols)
 
     @property
     def squared_forward(self) -> FloatArray:
@@ -84,10 +85,14 @@ class CrossValidation:
     def to_dict(self) -> dict[str, Any]:
         n = int(self.rows.size)
         fwd = figures(self.forward, self.rows, self.cols)
+        folds = np.full(self.shape, -1, dtype=np.int64)
+        folds[self.rows, self.cols] = fold_ids(n)
         return {
             "scheme": scheme(n),
             "evaluation": self.method,
             "nodes": n,
+            # fold of each node, laid out like the plate (null: not measured)
+            "folds": [[None if f < 0 else f for f in row] for row in folds.tolist()],
             "forward": {**fwd, "s_R_stderr": self.standard_error()},
             "inverse": figures(self.inverse, self.rows, self.cols),
         }
@@ -134,7 +139,7 @@ def _poly(data: NodeData, params: FitParams) -> CrossValidation:
         s, t = Window.of(inputs).normalise(inputs)
         Q = _orthonormal(vander2d(s, t, params.degree, "legendre") * sw[:, None])
         out.append(_held_out(Q, res * sw[:, None], folds) / sw[:, None])
-    return CrossValidation(out[0] * UM_PER_MM, out[1], rows, cols, "closed form")
+    return CrossValidation(out[0] * UM_PER_MM, out[1], rows, cols, "closed form", data.shape)
 
 
 def _radial(data: NodeData, params: FitParams) -> CrossValidation:
@@ -153,7 +158,7 @@ def _radial(data: NodeData, params: FitParams) -> CrossValidation:
             / fit.sqrt_weights
         )
         out.append(np.stack([held[:n], held[n:]], axis=1) * fit.output_scale)
-    return CrossValidation(out[0] * UM_PER_MM, out[1], rows, cols, "linearised")
+    return CrossValidation(out[0] * UM_PER_MM, out[1], rows, cols, "linearised", data.shape)
 
 
 def _refit(data: NodeData, params: FitParams) -> CrossValidation:
@@ -170,7 +175,7 @@ def _refit(data: NodeData, params: FitParams) -> CrossValidation:
         model: CalibrationModel = fit_model(NodeData(data.lattice, measured, weights), params)
         fwd[idx] = (X[idx] - model.forward(U[idx]).points) * UM_PER_MM
         inv[idx] = U[idx] - model.inverse(X[idx]).points
-    return CrossValidation(fwd, inv, rows, cols, "refit")
+    return CrossValidation(fwd, inv, rows, cols, "refit", data.shape)
 
 
 __all__ = ["CalibrationError", "CrossValidation", "cross_validate", "fold_ids", "scheme"]

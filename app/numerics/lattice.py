@@ -108,6 +108,10 @@ class NodeData:
         return cls(Lattice.of_plate(m.plate), np.array(m.mean), m.weights(weights))  # type: ignore[arg-type]
 
     @property
+    def shape(self) -> tuple[int, int]:
+        return (self.lattice.rows, self.lattice.cols)
+
+    @property
     def valid(self) -> BoolArray:
         return np.isfinite(self.measured).all(axis=-1) & (self.weights > 0)
 

@@ -1,4 +1,4 @@
-"""POST /selection: the held-out table of SPEC 4.5, and method=auto."""
+"""POST /selection: the cross-validated table of SPEC 4.5, and method=auto."""
 
 from __future__ import annotations
 
@@ -30,12 +30,16 @@ def _setup(admin: Api, dev_id: str, m: Any) -> str:
     return str(up["grid"]["id"])
 
 
+def _tied_and_chosen(table: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    ok = [c for c in table["candidates"] if not c.get("error")]
+    chosen = next(c for c in ok if c["label"] == table["best"]["label"])
+    return [c for c in ok if c["tied_with_best"]], chosen
+
+
 def test_selection_shows_overfitting_on_a_small_plate(
     admin: Api, operator: Api, dev_id: str
 ) -> None:
-    m = measure(
-        PlateGeom(13, 13, 10.0, 10.0), brown_conrady_camera(), reps=3, noise_um=2.0, seed=51
-    )
+    m = measure(PlateGeom(8, 8, 10.0, 10.0), brown_conrady_camera(), reps=3, noise_um=2.0, seed=51)
     gid = _setup(admin, dev_id, m)
     r = operator.post(
         f"/v1/devices/{dev_id}/selection",
@@ -46,58 +50,63 @@ def test_selection_shows_overfitting_on_a_small_plate(
     )
     assert r.status_code == 200, r.text
     table = r.json()
+    assert table["scheme"] == "10-fold over the 64 valid nodes (random folds, seed 0)"
     cands = table["candidates"]
     assert len(cands) == 9
     ok = [c for c in cands if c["params"]["method"] == "poly" and not c.get("error")]
-    assert len(ok) >= 5
+    assert len(ok) == 7
     for c in cands:
         if c.get("error"):
             continue
         for part in ("fit", "heldout"):
             assert {"R_max", "mean_R", "sigma_R", "s_R"} <= set(c[part]), c
+        assert c["heldout"] == c["cv"]["forward"]
     fit_sr = [c["fit"]["s_R"] for c in ok]
-    held_sr = [c["heldout"]["s_R"] for c in ok]
+    held_sr = [c["cv"]["forward"]["s_R"] for c in ok]
     # more terms never fit the same nodes worse
     assert all(b <= a * (1 + 1e-9) for a, b in itertools.pairwise(fit_sr)), fit_sr
-    # the held-out error has an interior minimum and rises at the highest degrees
+    # the cross-validated error has an interior minimum and rises at the highest degrees
     k = int(np.argmin(held_sr))
     assert 0 < k < len(held_sr) - 1, held_sr
     assert held_sr[-1] > 1.05 * held_sr[k], held_sr
-    # best = the lowest held-out s_R, ties (within the reported fraction) to a faster one
-    ok_all = [c for c in cands if not c.get("error")]
-    best_sr = min(c["heldout"]["s_R"] for c in ok_all)
-    chosen = next(c for c in ok_all if c["label"] == table["best"]["label"])
-    tie = float(table.get("tie_fraction", 0.0))
-    assert chosen["heldout"]["s_R"] <= best_sr * (1 + tie) + 1e-12
+    # best: the simplest candidate tied (within the CV's standard error) with the lowest
+    tied, chosen = _tied_and_chosen(table)
+    lowest = min((c for c in cands if not c.get("error")), key=lambda c: c["cv"]["forward"]["s_R"])
+    assert lowest in tied and chosen in tied
+    assert chosen["complexity"] == min(c["complexity"] for c in tied)
 
 
-def test_selection_figures_match_an_independent_held_out_fit(admin: Api, dev_id: str) -> None:
-    """Recompute the poly rows from the scheme the table states (fit on even rows and
-    columns, evaluate on the others)."""
+def test_selection_figures_match_an_independent_cross_validation(admin: Api, dev_id: str) -> None:
+    """Recompute the poly rows from the folds the table states: fit without each fold
+    by plain least squares, evaluate on it."""
     m = measure(PlateGeom(13, 15, 8.0, 9.0), brown_conrady_camera(), reps=3, seed=52)
     gid = _setup(admin, dev_id, m)
     r = admin.post(f"/v1/devices/{dev_id}/selection", json={"grid_id": gid, "candidates": POLY[:5]})
     assert r.status_code == 200, r.text
     table = r.json()
-    assert "0, 2, 4" in table["scheme"]
+    assert table["scheme"].startswith("10-fold over the 195 valid nodes")
     means, ideal = m.means(), m.plate.ideal()
-    kept = np.zeros(means.shape[:2], dtype=bool)
-    kept[::2, ::2] = True
-    assert table["fit_nodes"] == int(kept.sum())
-    assert table["heldout_nodes"] == int((~kept).sum())
     for c in table["candidates"]:
         deg = c["params"]["degree"]
-        poly = LsqPoly.fit(means[kept], ideal[kept], deg)
-        for part, mask in (("fit", kept), ("heldout", ~kept)):
-            res = (ideal[mask] - poly(means[mask])) * 1e3
-            mine = figures(res[:, 0], res[:, 1])
+        folds = np.array(c["cv"]["folds"], dtype=float)
+        assert sorted(np.unique(folds)) == list(range(10))
+        res = np.empty_like(ideal)
+        for f in range(10):
+            out = folds == f
+            poly = LsqPoly.fit(means[~out], ideal[~out], deg)
+            res[out] = ideal[out] - poly(means[out])
+        mine = figures(res[..., 0].ravel() * 1e3, res[..., 1].ravel() * 1e3)
+        whole = LsqPoly.fit(means.reshape(-1, 2), ideal.reshape(-1, 2), deg)
+        fit_res = (ideal - whole(means)).reshape(-1, 2) * 1e3
+        own = figures(fit_res[:, 0], fit_res[:, 1])
+        for part, ref in (("heldout", mine), ("fit", own)):
             for key in ("s_x", "s_y", "s_R", "R_max", "mean_R"):
-                assert abs(c[part][key] - mine[key]) < 1e-6 * mine["R_max"] + 1e-9, (
+                assert abs(c[part][key] - ref[key]) < 1e-6 * ref["R_max"] + 1e-9, (
                     deg,
                     part,
                     key,
                     c[part][key],
-                    mine[key],
+                    ref[key],
                 )
 
 
@@ -107,25 +116,27 @@ def test_auto_picks_a_selection_best_and_records_the_resolved_method(
     m = measure(PlateGeom(13, 13, 10.0, 10.0), film_scanner(), reps=3, noise_um=1.0, seed=53)
     gid = _setup(admin, dev_id, m)
     table = admin.post(f"/v1/devices/{dev_id}/selection", json={"grid_id": gid}).json()
-    ok = [c for c in table["candidates"] if not c.get("error")]
-    lowest = min(c["heldout"]["s_R"] for c in ok)
-    tie = float(table["tie_fraction"])
-    tied = [c["params"] for c in ok if c["heldout"]["s_R"] <= lowest * (1 + tie)]
+    tied, chosen = _tied_and_chosen(table)
     cal = admin.fit(dev_id, gid, {"method": "auto"})
-    assert cal["method"] in ("poly", "interp", "combined")
+    assert cal["method"] == chosen["params"]["method"]
     assert cal["params"]["method"] == cal["method"]
-    resolved = {k: cal["params"][k] for k in ("method", "degree", "basis")}
-    assert any(all(resolved.get(k) == v for k, v in t.items() if k in resolved) for t in tied), (
-        resolved,
-        tied,
-    )
-    # default candidate set covers all three methods and degrees 1–7
+    assert all(cal["params"][k] == v for k, v in chosen["params"].items()), (cal, chosen)
+    assert chosen["complexity"] == min(c["complexity"] for c in tied)
+    # the calibration's cross-validated headline figures are the chosen row's
+    assert cal["summary"]["forward"]["s_R_cv"] == pytest.approx(chosen["cv"]["forward"]["s_R"])
+    # default candidate set covers every method, poly degrees 1–7, radial 1–4 terms
     labels = {c["params"]["method"] for c in table["candidates"]}
-    assert labels == {"poly", "interp", "combined"}
+    assert labels == {"poly", "interp", "combined", "radial"}
     degrees = {
         c["params"].get("degree") for c in table["candidates"] if c["params"]["method"] == "poly"
     }
     assert degrees == set(range(1, 8))
+    terms = {
+        (c["params"]["radial_terms"], c["params"]["tangential"])
+        for c in table["candidates"]
+        if c["params"]["method"] == "radial"
+    }
+    assert terms == {(k, t) for k in range(1, 5) for t in (False, True)}
 
 
 def test_selection_is_deterministic(admin: Api, dev_id: str) -> None:
