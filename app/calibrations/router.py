@@ -12,6 +12,7 @@ from app.calibrations import service, workflow
 from app.calibrations.core import drift_between, model_from_dict, selection
 from app.calibrations.schemas import (
     CALIBRATION_EXAMPLE,
+    ActivationRead,
     CalibrationCreate,
     CalibrationList,
     CalibrationRead,
@@ -239,7 +240,7 @@ def get_plot(
 
 @router.post(
     "/calibrations/{version}/activate",
-    response_model=CalibrationRead,
+    response_model=ActivationRead,
     responses=problems(401, 403, 404, 409),
 )
 def activate_calibration(

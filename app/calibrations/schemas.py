@@ -83,6 +83,45 @@ class CalibrationRead(BaseModel):
     )
 
 
+class ValidityPeriod(BaseModel):
+    """An interval of validity ``[from, until)``."""
+
+    model_config = ConfigDict(populate_by_name=True)
+
+    from_: datetime = Field(alias="from", description="Start (inclusive).")
+    until: datetime | None = Field(
+        description="End (exclusive); null: open-ended, so it applies now."
+    )
+
+
+class ReplacedPeriod(ValidityPeriod):
+    version: int = Field(description="The calibration that applied there before.")
+
+
+class ActivationRead(CalibrationRead):
+    """An activation's answer: the calibration, now active, and what changed hands. It
+    claims every time from its valid_from on; the latest activation wins."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    **CALIBRATION_EXAMPLE,
+                    "covers": [{"from": "2025-03-01T09:30:00Z", "until": None}],
+                    "replaces": [{"version": 2, "from": "2025-03-02T08:00:00Z", "until": None}],
+                }
+            ]
+        }
+    )
+
+    covers: list[ValidityPeriod] = Field(
+        description="The intervals in which this calibration now applies (at= resolution)."
+    )
+    replaces: list[ReplacedPeriod] = Field(
+        description="The parts of other calibrations' intervals this activation took over."
+    )
+
+
 class CalibrationList(BaseModel):
     items: list[CalibrationRead]
     next: str | None
