@@ -419,7 +419,7 @@ def _cases(
         {"json": {"grid_id": g5, "params": {"method": "combined", "degree": 5}}},
         422,
     )
-    yield "fit-auto-on-2x2", "post", C, {"json": {"grid_id": g2, "params": {"method": "auto"}}}, 422
+    # (auto on a 2 × 2 plate is no longer an error: leave-one-out judges degree 1 on it)
     yield "fit-degree-8", "post", C, {"json": {"grid_id": g, "params": {"degree": 8}}}, 422
     yield "fit-degree-0", "post", C, {"json": {"grid_id": g, "params": {"degree": 0}}}, 422
     yield "fit-degree-string", "post", C, {"json": {"grid_id": g, "params": {"degree": "5"}}}, 422

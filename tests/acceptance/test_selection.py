@@ -97,7 +97,7 @@ def test_selection_figures_match_an_independent_cross_validation(admin: Api, dev
             res[out] = ideal[out] - poly(means[out])
         mine = figures(res[..., 0].ravel() * 1e3, res[..., 1].ravel() * 1e3)
         whole = LsqPoly.fit(means.reshape(-1, 2), ideal.reshape(-1, 2), deg)
-        fit_res = (ideal - whole(means)).reshape(-1, 2) * 1e3
+        fit_res = (ideal.reshape(-1, 2) - whole(means.reshape(-1, 2))) * 1e3
         own = figures(fit_res[:, 0], fit_res[:, 1])
         for part, ref in (("heldout", mine), ("fit", own)):
             for key in ("s_x", "s_y", "s_R", "R_max", "mean_R"):

@@ -52,7 +52,7 @@ def test_rejected_calibration_is_never_auto_activated(client: TestClient, keys: 
     out = upload(client, device, params={"activate": "true"})
     cal = out["calibration"]
     assert cal["status"] == "rejected" and cal["accepted"] is False
-    assert cal["rejection_reasons"][0].startswith("forward s_R ")
+    assert cal["rejection_reasons"][0].startswith("cross-validated forward s_R ")
     assert client.get(f"/v1/devices/{device}", headers=keys.reader).json()["active_version"] is None
     r = client.post(f"/v1/devices/{device}/calibrations/1/activate", headers=ADMIN)
     assert r.status_code == 409

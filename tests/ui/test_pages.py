@@ -135,8 +135,9 @@ def test_device_list_shows_active_version_and_figures(
     assert row, "the device's row is missing"
     text = row.group(0)
     assert f'calibrations/{device["active_version"]}">v{device["active_version"]}</a>' in text
-    assert num(active["summary"]["forward"]["s_R"], 2) in text
-    assert num(last["summary"]["forward"]["s_R"], 2) in text
+    # the headline is the cross-validated figure
+    assert num(active["summary"]["forward"]["s_R_cv"], 2) in text
+    assert num(last["summary"]["forward"]["s_R_cv"], 2) in text
     grid = api(client, f"/v1/devices/{seeded.device}/grids/{last['grid_id']}")
     assert f"verdict-{grid['stability']['verdict']}" in text
 
