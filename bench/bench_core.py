@@ -12,9 +12,11 @@ The table gives the best rate, that rate as a fraction of the best copy rate, an
 spread (median time / best time) that shows how noisy the run was.
 
 Fits: ``app.numerics.fit.fit`` with its full report (forward and inverse residual
-sections, round trip on a 2× dense lattice, held-out refit, stability test,
-histograms) on simulated film-scanner plates; and the held-out selection table of
-the default candidates on a 975-node plate. Also round-robin, best and spread.
+sections, round trip on a 2× dense lattice, cross-validation, stability test,
+histograms) on simulated film-scanner plates; the radial model's fit on a 3,773-node
+camera plate; and ``auto`` (the cross-validated selection over every default
+candidate, then the fit and its report) on 975 and 3,773 nodes. Round-robin, best and
+spread.
 
 Run time is bounded (well under two minutes on a 2-core machine).
 """
@@ -38,11 +40,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app.numerics import kernels
 from app.numerics.fit import fit
 from app.numerics.lattice import NodeData
-from app.numerics.models import fit_combined, fit_grid, fit_polynomial
+from app.numerics.methods import fit_model
+from app.numerics.models import fit_combined, fit_grid, fit_polynomial, fit_radial
 from app.numerics.params import FitParams
 from app.numerics.plate import Plate
-from app.numerics.selection import selection_table
-from app.numerics.simulate import SimulatedDevice, simulate_plate
+from app.numerics.simulate import SimulatedDevice, camera_plate, lens_preset, simulate_plate
 
 N_POINTS = 1_000_000
 STEP_MM = 10.0
@@ -141,6 +143,22 @@ def row(label: str, value: str, frac: str, spread: str, target: str, ok: bool | 
     return ROW.format(label, value, frac, spread, target, verdict)
 
 
+def lens_plate(rows: int, cols: int, seed: int = 0) -> object:
+    plate = camera_plate(rows, cols)
+    device = SimulatedDevice.camera_lens(lens_preset("brown-barrel"), plate)
+    return simulate_plate(plate, device, noise_um=1.0, seed=seed)
+
+
+def field_points(sim: object, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Points spread over the calibrated field: ideal positions inside the plate, and
+    the device coordinates that see them."""
+    rect = NodeData.of_measurement(sim.measurement).lattice.rect  # type: ignore[attr-defined]
+    xy = np.column_stack(
+        [rng.uniform(rect[0], rect[1], N_POINTS), rng.uniform(rect[2], rect[3], N_POINTS)]
+    )
+    return xy, np.ascontiguousarray(sim.device.distort(xy))  # type: ignore[attr-defined]
+
+
 def kernel_rows(rounds: int) -> list[str]:
     rng = np.random.default_rng(0)
     sim = film_plate(25, 39)
@@ -148,13 +166,13 @@ def kernel_rows(rounds: int) -> list[str]:
     poly5 = fit_polynomial(data, 5, "orthogonal")
     grid = fit_grid(data)
     comb = fit_combined(data, 3, "orthogonal", 1, "lsq")
-    # Points spread over the calibrated field: ideal positions inside the plate, and
-    # the device coordinates that see them.
-    rect = data.lattice.rect
-    xy = np.column_stack(
-        [rng.uniform(rect[0], rect[1], N_POINTS), rng.uniform(rect[2], rect[3], N_POINTS)]
-    )
-    uv = np.ascontiguousarray(sim.device.distort(xy))
+    spline = fit_combined(data, 3, "orthogonal", 1, "lsq", interpolant="spline")
+    xy, uv = field_points(sim, rng)
+    lens = lens_plate(25, 37)
+    ldata = NodeData.of_measurement(lens.measurement)  # type: ignore[attr-defined]
+    radial = fit_radial(ldata, 3, True)
+    rspline = fit_combined(ldata, 3, "orthogonal", 1, "lsq", base="radial", interpolant="spline")
+    lxy, luv = field_points(lens, rng)
 
     cases: list[tuple[str, Callable[[], object], np.ndarray, float | None]] = [
         ("poly degree 5 forward", lambda: poly5.forward(uv), uv, 100e6),
@@ -164,7 +182,24 @@ def kernel_rows(rounds: int) -> list[str]:
         ("interp forward (cell search)", lambda: grid.forward(uv), uv, 30e6),
         ("combined degree 3 k=1 forward (fixed point)", lambda: comb.forward(uv), uv, 50e6),
         ("combined degree 3 k=1 inverse (fitted)", lambda: comb.inverse(xy), xy, None),
-        ("combined degree 3 inverse exact", lambda: comb.inverse(xy, exact=True), xy, None),
+        ("combined degree 3 inverse exact", lambda: comb.inverse(xy, exact=True), xy, 20e6),
+        ("combined degree 3 + spline forward", lambda: spline.forward(uv), uv, 50e6),
+        (
+            "combined degree 3 + spline inverse exact",
+            lambda: spline.inverse(xy, exact=True),
+            xy,
+            20e6,
+        ),
+        ("radial 3 + tangential forward (camera)", lambda: radial.forward(luv), luv, 100e6),
+        ("radial 3 + tangential inverse (fitted)", lambda: radial.inverse(lxy), lxy, None),
+        ("radial 3 + tangential inverse exact", lambda: radial.inverse(lxy, exact=True), lxy, 20e6),
+        ("combined radial + spline forward (camera)", lambda: rspline.forward(luv), luv, 50e6),
+        (
+            "combined radial + spline inverse exact",
+            lambda: rspline.inverse(lxy, exact=True),
+            lxy,
+            20e6,
+        ),
     ]
     times = round_robin([(fn, src) for _, fn, src, _ in cases], rounds, budget_s=45.0)
     best_copy = min(min(t_copy) for _, t_copy in times)
@@ -198,17 +233,24 @@ def kernel_rows(rounds: int) -> list[str]:
 def fit_rows(rounds: int) -> list[str]:
     params = FitParams(method="poly", degree=5)
     plates = [film_plate(13, 20, seed=1).measurement, film_plate(49, 77, seed=1).measurement]
-    selection_plate = film_plate(25, 39, seed=2).measurement
+    lens = NodeData.of_measurement(lens_plate(49, 77, seed=1).measurement)  # type: ignore[attr-defined]
+    radial = FitParams(method="radial")
     cases: list[tuple[Callable[[], object], np.ndarray | None]] = [
         (lambda m=m: fit(m, params), None) for m in plates
     ]
-    cases.append((lambda: selection_table(selection_plate, FitParams(method="auto")), None))
+    cases.append((lambda: fit_model(lens, radial), None))
     times = round_robin(cases, rounds, budget_s=25.0)
+    # auto: a few seconds a call, so three calls each
+    auto = FitParams(method="auto")
+    autos = [film_plate(25, 39, seed=2).measurement, film_plate(49, 77, seed=2).measurement]
+    times += round_robin([(lambda m=m: fit(m, auto), None) for m in autos], 3, budget_s=0.0)
     out = []
     labels = [
         ("fit poly degree 5 + reports, 260 nodes (13×20)", 10e-3),
         ("fit poly degree 5 + reports, 3773 nodes (49×77)", 50e-3),
-        ("selection table, 975 nodes (25×39)", 2.0),
+        ("radial model fit (both directions), 3773 nodes", 100e-3),
+        ("auto: selection + fit + reports, 975 nodes", 3.0),
+        ("auto: selection + fit + reports, 3773 nodes", 10.0),
     ]
     for (label, target), (t_fn, _) in zip(labels, times, strict=True):
         best = min(t_fn)

@@ -11,6 +11,7 @@ import orjson
 from fastapi.testclient import TestClient
 
 from app.numerics.plate import Measurement
+from app.numerics.simulate import SimulatedDevice, camera_plate, simulate_plate
 from app.ui.formatting import num
 from tests.conftest import ADMIN, Keys, make_device, table_counts, upload
 from tests.ui.conftest import Browsers, Seeded, browser, csrf_of, film_plate, secret_of, sign_in
@@ -190,6 +191,34 @@ def test_calibration_page_shows_the_report(
     assert first_row and int(first_row.group(1)) == report["plate"]["rows"] - 1
     assert 'model.json" download' in body
     assert "Activate v3" not in body, "a reader sees no activate button"
+
+
+def test_radial_calibration_page_shows_the_lens_parameters(
+    browsers: Browsers, client: TestClient
+) -> None:
+    plate = camera_plate(9, 13)
+    device = SimulatedDevice.camera_lens("brown-barrel", plate)
+    m = simulate_plate(plate, device, noise_um=1.0, seed=4).measurement
+    dev = make_device(client, {"preset": "camera"}, unit="px")
+    cal = upload(client, dev, m)["calibration"]
+    assert cal["method"] == "radial" and cal["params"]["radial_terms"] == 3
+    report = api(client, f"/v1/devices/{dev}/calibrations/1")["report"]
+    body = browsers.reader.get(f"/ui/devices/{dev}/calibrations/1").text
+    assert "radial, 3 radial terms + tangential" in body
+    table = re.search(r'<div class="columns" id="radial-parameters">.*?</div>', body, re.S)
+    assert table
+    for direction in ("forward", "inverse"):
+        params = report["radial"][direction]["parameters"]
+        assert list(params) == [
+            "center_x", "center_y", "k1", "k2", "k3", "p1", "p2", "a0", "a1", "a2", "b0", "b1", "b2"
+        ]  # fmt: skip
+        k1 = params["k1"]
+        assert f'<td class="n">{k1["value"]:.6g}</td><td class="n">{k1["stderr"]:.2g}</td>' in (
+            table.group(0)
+        )
+    # cross-validated figures, forward and inverse
+    assert 'id="heldout-inverse-figures"' in body
+    assert num(report["heldout"]["inverse"]["s_R"], 4) in body
 
 
 def test_plots_are_cached_with_etags(browsers: Browsers, seeded: Seeded) -> None:
