@@ -1,19 +1,32 @@
 """Compiled point kernels (numba): one pass over (N, 2) points each.
 
-The kernels are generated into ``_generated.py`` (unrolled per polynomial degree by
-``kernelgen.py``, which also explains their design). Each is a block worker: it
-claims blocks of points from a shared counter until none is left. A serial call runs
-it on the calling thread; a parallel call also on :func:`threads` − 1 helper threads
-(the workers release the GIL), and returns as soon as every block is done — a helper
-that a busy core has not even started yet holds nothing up, it just finds no block.
-Both are the same compiled code and every point's result depends on that point
-alone, so serial and parallel results are bit-identical. :func:`run` picks serial
-below :data:`PARALLEL_THRESHOLD` points (:data:`PARALLEL_THRESHOLDS` for the
-iterative kernels): handing work to a helper costs more than a small batch takes.
+The per-degree kernels are generated into ``_generated.py`` (unrolled per polynomial
+degree by ``kernelgen.py``, which also explains their design); the others are written
+by hand in ``pointkernels.py``; both are built from the primitives of
+``kernel_primitives.py``. Models call them through the typed wrappers of
+``kernel_calls.py``; :func:`run` is the untyped entry point below those.
+
+Each kernel is a block worker: it claims blocks of points from a shared counter until
+none is left. A serial call runs it on the calling thread; a parallel call also on
+:func:`threads` − 1 helper threads (the workers release the GIL), and returns as
+soon as every block is done — a helper that a busy core has not even started yet
+holds nothing up, it just finds no block. Both are the same compiled code and every
+point's result depends on that point alone, so serial and parallel results are
+bit-identical. :func:`run` picks serial below :data:`PARALLEL_THRESHOLD` points
+(:data:`PARALLEL_THRESHOLDS` for the iterative kernels): handing work to a helper
+costs more than a small batch takes.
 
 A kernel is compiled with an explicit signature on first use and cached on disk
 (``cache=True``), so after :func:`warm_up` (run at service start) no request pays
 for compilation.
+
+Stale caches: numba keys a kernel's cache entry on the source file that *defines* the
+kernel (``_generated.py`` or ``pointkernels.py``: its path and timestamp), not on the
+files of the functions it calls, whose code is compiled (mostly inlined) into it.
+After editing ``kernel_primitives.py`` alone, the kernels would load their old
+machine code from the cache: delete the cache files first
+(``find app -name '*.nbi' -delete; find app -name '*.nbc' -delete``), or touch
+the kernel modules.
 
 Conventions
 -----------
@@ -49,7 +62,8 @@ from numba import njit, types
 from numpy.typing import NDArray
 
 from . import _generated, pointkernels
-from .kernelgen import BLOCK, DEGREES, LOCATOR_DEGREES
+from .kernel_primitives import BLOCK
+from .kernelgen import DEGREES, LOCATOR_DEGREES
 
 #: Batches at least this large run on all threads. A parallel call costs ~20 µs more
 #: (handing work to the pool) and gains nothing while the other core is busy; on an
@@ -79,7 +93,8 @@ _f, _i = types.float64, types.int64
 _COUNTER = types.Array(types.int64, 1, "C")
 
 #: Kernel arguments (each worker takes ``counter, n_blk`` first); the first argument
-#: is always the (N, 2) point array.
+#: is always the (N, 2) point array. The first five are generated per degree
+#: (:data:`PER_DEGREE`), the others are hand-written (``pointkernels.py``).
 SIGNATURES = {
     "poly_eval": types.void(_R2, _R1, _R2, _W2),
     "poly_eval_rect": types.void(_R2, _R1, _R2, _R1, _f, _W2, _WB1),
@@ -91,7 +106,6 @@ SIGNATURES = {
     "table_add": types.void(_R2, _R1, _R1, _R1, _f, _R3, _W2),
     "grid_inverse": types.void(_R2, _R1, _i, _i, _R3, _f, _W2, _WB1),
     "rect_ood": types.void(_R2, _R1, _f, _WB1),
-    # Hand-written kernels (pointkernels.py).
     "radial_eval": types.void(_R2, _R1, _W2),
     "radial_eval_rect": types.void(_R2, _R1, _R1, _f, _W2, _WB1),
     "radial_newton": types.void(_R2, _R2, _R1, _f, _f, _i, _W2, _WB1),
@@ -124,7 +138,7 @@ def worker(name: str, degree: int = 0) -> Worker:
             fn = _workers.get(key)
             if fn is None:
                 src = _source_name(name, degree)
-                py = getattr(_generated, src, None) or getattr(pointkernels, src)
+                py = getattr(_generated if name in PER_DEGREE else pointkernels, src)
                 sig = types.void(_COUNTER, _i, *SIGNATURES[name].args)
                 fn = njit(sig, cache=True, nogil=True, error_model="numpy")(py)
                 _workers[key] = fn

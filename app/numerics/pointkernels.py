@@ -1,9 +1,16 @@
-"""Hand-written point kernels: the radial lens model and bicubic patch tables.
+"""Hand-written point kernels: bilinear node tables, the radial lens model and bicubic
+patch tables.
 
 Unlike the polynomial kernels (``_generated.py``, unrolled per degree by
 ``kernelgen.py``) these have a fixed shape, so they are ordinary functions, compiled
 by ``kernels.py`` with the signatures in ``kernels.SIGNATURES`` and run as the same
-block workers (see ``kernels.py`` for the protocol and the argument conventions).
+block workers (see ``kernels.py`` for the protocol and the argument conventions),
+built from the primitives of ``kernel_primitives.py``.
+
+The node-table kernels (:func:`table_add`, :func:`grid_inverse`) follow the design of
+the generated ones (``kernelgen.py``): flat views, per-block work columns allocated
+once a worker has claimed a block, a vector pass for the cell indices and local
+coordinates, then a scalar pass for the table lookups (gathers are not vectorised).
 
 Radial parameters ``rp`` (16,): ``cx, cy, 1/scale, k1, k2, k3, k4, p1, p2, a0, a1, a2,
 b0, b1, b2, 0`` — the distortion centre and normalising scale of the input, the
@@ -21,7 +28,139 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._generated import BLOCK, _fetch_add
+from .kernel_primitives import BLOCK, clampf, fetch_add, is_step1, table_cell, tlerp
+
+
+def table_add(counter, n_blk, pts, lat, idx_x, idx_y, k, table, out):  # pragma: no cover - compiled
+    """out += D(pts) for a residual table D on the ideal lattice (step k)."""
+    x0 = lat[0]
+    y0 = lat[1]
+    isx = lat[2]
+    isy = lat[3]
+    tf = table.reshape(table.size)
+    row = 2 * table.shape[1]
+    jmax = idx_x.shape[0] - 2.0
+    imax = idx_y.shape[0] - 2.0
+    k1 = is_step1(idx_x, idx_y, k)
+    pf = pts.reshape(2 * pts.shape[0])
+    of = out.reshape(2 * pts.shape[0])
+    n_pts = pts.shape[0]
+    blk = fetch_add(counter, 0)
+    if blk < 0 or blk >= n_blk:
+        return
+    size = min(BLOCK, n_pts)
+    SA = np.empty(size, np.float64)
+    SB = np.empty(size, np.float64)
+    QQ = np.empty(size, np.int64)
+    while True:
+        lo = blk * BLOCK
+        m = min(BLOCK, n_pts - lo)
+        P = pf[2 * lo : 2 * (lo + m)]
+        Q = of[2 * lo : 2 * (lo + m)]
+        if k1:
+            for n in range(m):
+                fx = (P[2 * n] - x0) * isx
+                fy = (P[2 * n + 1] - y0) * isy
+                fj = clampf(np.floor(fx), 0.0, jmax)
+                fi = clampf(np.floor(fy), 0.0, imax)
+                SA[n] = fx - fj
+                SB[n] = fy - fi
+                QQ[n] = int(fi) * row + 2 * int(fj)
+        else:
+            for n in range(m):
+                j, a = table_cell((P[2 * n] - x0) * isx, idx_x, k)
+                i, b = table_cell((P[2 * n + 1] - y0) * isy, idx_y, k)
+                SA[n] = a
+                SB[n] = b
+                QQ[n] = i * row + 2 * j
+        for n in range(m):
+            q = QQ[n]
+            a = SA[n]
+            b = SB[n]
+            Q[2 * n] += tlerp(tf, q, row, a, b)
+            Q[2 * n + 1] += tlerp(tf, q + 1, row, a, b)
+        fetch_add(counter, 1)
+        blk = fetch_add(counter, 0)
+        if blk < 0 or blk >= n_blk:
+            break
+
+
+def grid_inverse(
+    counter, n_blk, pts, lat, ncols, nrows, table, tol, out, ood
+):  # pragma: no cover - compiled
+    """Bilinear interpolation of the node table on the ideal lattice; ``ood`` where the
+    point's fractional lattice index leaves [−tol, n − 1 + tol]."""
+    x0 = lat[0]
+    y0 = lat[1]
+    isx = lat[2]
+    isy = lat[3]
+    tf = table.reshape(table.size)
+    row = 2 * ncols
+    jmax = ncols - 2.0
+    imax = nrows - 2.0
+    fx_hi = ncols - 1 + tol
+    fy_hi = nrows - 1 + tol
+    pf = pts.reshape(2 * pts.shape[0])
+    of = out.reshape(2 * pts.shape[0])
+    n_pts = pts.shape[0]
+    blk = fetch_add(counter, 0)
+    if blk < 0 or blk >= n_blk:
+        return
+    size = min(BLOCK, n_pts)
+    SA = np.empty(size, np.float64)
+    SB = np.empty(size, np.float64)
+    QQ = np.empty(size, np.int64)
+    while True:
+        lo = blk * BLOCK
+        m = min(BLOCK, n_pts - lo)
+        P = pf[2 * lo : 2 * (lo + m)]
+        Q = of[2 * lo : 2 * (lo + m)]
+        D = ood[lo : lo + m]
+        for n in range(m):
+            fx = (P[2 * n] - x0) * isx
+            fy = (P[2 * n + 1] - y0) * isy
+            fj = clampf(np.floor(fx), 0.0, jmax)
+            fi = clampf(np.floor(fy), 0.0, imax)
+            SA[n] = fx - fj
+            SB[n] = fy - fi
+            QQ[n] = int(fi) * row + 2 * int(fj)
+            D[n] = not ((-tol <= fx) & (fx <= fx_hi) & (-tol <= fy) & (fy <= fy_hi))
+        for n in range(m):
+            q = QQ[n]
+            a = SA[n]
+            b = SB[n]
+            Q[2 * n] = tlerp(tf, q, row, a, b)
+            Q[2 * n + 1] = tlerp(tf, q + 1, row, a, b)
+        fetch_add(counter, 1)
+        blk = fetch_add(counter, 0)
+        if blk < 0 or blk >= n_blk:
+            break
+
+
+def rect_ood(counter, n_blk, pts, rect, tol, ood):  # pragma: no cover - compiled
+    """ood = the points outside ``rect`` widened by ``tol`` (NaN counts as outside)."""
+    x0 = rect[0] - tol
+    x1 = rect[1] + tol
+    y0 = rect[2] - tol
+    y1 = rect[3] + tol
+    pf = pts.reshape(2 * pts.shape[0])
+    n_pts = pts.shape[0]
+    blk = fetch_add(counter, 0)
+    if blk < 0 or blk >= n_blk:
+        return
+    while True:
+        lo = blk * BLOCK
+        m = min(BLOCK, n_pts - lo)
+        P = pf[2 * lo : 2 * (lo + m)]
+        D = ood[lo : lo + m]
+        for n in range(m):
+            x = P[2 * n]
+            y = P[2 * n + 1]
+            D[n] = not ((x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1))
+        fetch_add(counter, 1)
+        blk = fetch_add(counter, 0)
+        if blk < 0 or blk >= n_blk:
+            break
 
 
 @njit(inline="always", cache=True)
@@ -67,7 +206,7 @@ def radial_eval(counter, n_blk, pts, rp, out):  # pragma: no cover - compiled
     pf = pts.reshape(2 * pts.shape[0])
     of = out.reshape(2 * pts.shape[0])
     n_pts = pts.shape[0]
-    blk = _fetch_add(counter, 0)
+    blk = fetch_add(counter, 0)
     while 0 <= blk < n_blk:
         lo = blk * BLOCK
         m = min(BLOCK, n_pts - lo)
@@ -77,8 +216,8 @@ def radial_eval(counter, n_blk, pts, rp, out):  # pragma: no cover - compiled
             x, y = _radial(rp, P[2 * n], P[2 * n + 1])
             Q[2 * n] = x
             Q[2 * n + 1] = y
-        _fetch_add(counter, 1)
-        blk = _fetch_add(counter, 0)
+        fetch_add(counter, 1)
+        blk = fetch_add(counter, 0)
 
 
 def radial_eval_rect(counter, n_blk, pts, rp, rect, tol, out, ood):  # pragma: no cover - compiled
@@ -90,7 +229,7 @@ def radial_eval_rect(counter, n_blk, pts, rp, rect, tol, out, ood):  # pragma: n
     pf = pts.reshape(2 * pts.shape[0])
     of = out.reshape(2 * pts.shape[0])
     n_pts = pts.shape[0]
-    blk = _fetch_add(counter, 0)
+    blk = fetch_add(counter, 0)
     while 0 <= blk < n_blk:
         lo = blk * BLOCK
         m = min(BLOCK, n_pts - lo)
@@ -102,8 +241,8 @@ def radial_eval_rect(counter, n_blk, pts, rp, rect, tol, out, ood):  # pragma: n
             Q[2 * n] = x
             Q[2 * n + 1] = y
             D[n] = not ((x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1))
-        _fetch_add(counter, 1)
-        blk = _fetch_add(counter, 0)
+        fetch_add(counter, 1)
+        blk = fetch_add(counter, 0)
 
 
 def radial_newton(
@@ -119,7 +258,7 @@ def radial_newton(
     sf = start.reshape(2 * targets.shape[0])
     of = out.reshape(2 * targets.shape[0])
     n_pts = targets.shape[0]
-    blk = _fetch_add(counter, 0)
+    blk = fetch_add(counter, 0)
     while 0 <= blk < n_blk:
         lo = blk * BLOCK
         m = min(BLOCK, n_pts - lo)
@@ -151,8 +290,8 @@ def radial_newton(
                 of[2 * n] = np.nan
                 of[2 * n + 1] = np.nan
             bad[n] = not ok
-        _fetch_add(counter, 1)
-        blk = _fetch_add(counter, 0)
+        fetch_add(counter, 1)
+        blk = fetch_add(counter, 0)
 
 
 @njit(inline="always", cache=True)
@@ -181,15 +320,15 @@ def patch_add(counter, n_blk, pts, lat, idx_x, idx_y, k, coef, out):  # pragma: 
     pf = pts.reshape(2 * pts.shape[0])
     of = out.reshape(2 * pts.shape[0])
     n_pts = pts.shape[0]
-    blk = _fetch_add(counter, 0)
+    blk = fetch_add(counter, 0)
     while 0 <= blk < n_blk:
         lo = blk * BLOCK
         for n in range(lo, lo + min(BLOCK, n_pts - lo)):
             dx, dy = _patch(lat, idx_x, idx_y, k, coef, pf[2 * n], pf[2 * n + 1])
             of[2 * n] += dx
             of[2 * n + 1] += dy
-        _fetch_add(counter, 1)
-        blk = _fetch_add(counter, 0)
+        fetch_add(counter, 1)
+        blk = fetch_add(counter, 0)
 
 
 def patch_fixed_point(
@@ -207,7 +346,7 @@ def patch_fixed_point(
     bf = base.reshape(2 * base.shape[0])
     of = out.reshape(2 * base.shape[0])
     n_pts = base.shape[0]
-    blk = _fetch_add(counter, 0)
+    blk = fetch_add(counter, 0)
     while 0 <= blk < n_blk:
         lo = blk * BLOCK
         for n in range(lo, lo + min(BLOCK, n_pts - lo)):
@@ -234,5 +373,5 @@ def patch_fixed_point(
                 of[2 * n + 1] = np.nan
             bad[n] = not ok
             ood[n] = not ((x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1))
-        _fetch_add(counter, 1)
-        blk = _fetch_add(counter, 0)
+        fetch_add(counter, 1)
+        blk = fetch_add(counter, 0)
