@@ -90,8 +90,11 @@ def to_utc(value: datetime, field: str, name: str | None = None) -> datetime:
         ) from None
 
 
-def parse_query_time(name: str, raw: str | None) -> datetime | None:
-    """A time query parameter: RFC 3339 with a zone, or a date (midnight UTC)."""
+def parse_query_time(name: str, raw: str | None, *, dates: bool = True) -> datetime | None:
+    """A time query parameter: RFC 3339 with a zone, or (``dates``) a date, midnight UTC.
+
+    The lists' bounds take dates; a transform's ``at`` does not (which calibration applies
+    to data taken "on 2025-03-01" is not a question with one answer)."""
     if raw is None:
         return None
     field = f"query.{name}"
@@ -99,12 +102,13 @@ def parse_query_time(name: str, raw: str | None) -> datetime | None:
         moment = datetime.fromisoformat(raw)
     except ValueError:
         moment = None
-    if moment is not None and moment.tzinfo is None and _DATE_ONLY.match(raw):
+    if dates and moment is not None and moment.tzinfo is None and _DATE_ONLY.match(raw):
         moment = moment.replace(tzinfo=UTC)
     if moment is None or moment.tzinfo is None:
+        also = " or a date (2025-03-01, midnight UTC)" if dates else ""
         message = (
             f"query parameter {name} must be an RFC 3339 time with a zone "
-            f"(e.g. 2025-03-01T12:00:00Z) or a date (2025-03-01, midnight UTC), got {raw!r}"
+            f"(e.g. 2025-03-01T12:00:00Z){also}, got {raw!r}"
         )
         raise AppError(422, message, errors=[{"field": field, "message": message}])
     return to_utc(moment, field, f"query parameter {name}")

@@ -57,7 +57,7 @@ def parse_selector(version: str | None, at: str | None) -> Selector:
             return Selector(impossible=version if len(version) <= 40 else f"{version[:40]}…")
         return Selector(version=number)
     if at is not None:
-        return Selector(at=parse_query_time("at", at))
+        return Selector(at=parse_query_time("at", at, dates=False))
     return Selector()
 
 

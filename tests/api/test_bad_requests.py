@@ -308,8 +308,8 @@ CASES: list[tuple[str, str, str, Any, str, int, str]] = [
         lambda w: {"json": {"u": 1, "v": 1}, "params": {"at": "yesterday"}},
         "reader",
         422,
-        "query parameter at must be an RFC 3339 time with a zone (e.g. 2025-03-01T12:00:00Z) "
-        "or a date (2025-03-01, midnight UTC), got 'yesterday'",
+        "query parameter at must be an RFC 3339 time with a zone (e.g. 2025-03-01T12:00:00Z), "
+        "got 'yesterday'",
     ),
     (
         "at without a zone",
@@ -319,8 +319,7 @@ CASES: list[tuple[str, str, str, Any, str, int, str]] = [
         "reader",
         422,
         "query parameter at must be an RFC 3339 time with a zone "
-        "(e.g. 2025-03-01T12:00:00Z) or a date (2025-03-01, midnight UTC), "
-        "got '2024-01-01T00:00:00'",
+        "(e.g. 2025-03-01T12:00:00Z), got '2024-01-01T00:00:00'",
     ),
     (
         "version is not a number",
