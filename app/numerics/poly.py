@@ -23,7 +23,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from . import kernels
+from . import kernel_calls
 from .bases import (
     FIXED_BASES,
     evaluate_orthogonal,
@@ -176,31 +176,13 @@ class Poly2D:
 
     def __call__(self, pts: FloatArray) -> FloatArray:
         """(N, 2) outputs at (N, 2) inputs."""
-        pts = as_points(pts)
-        out = np.empty_like(pts)
-        kernels.run("poly_eval", self.degree, pts.shape[0], pts, self._kwin, self._kc, out)
-        return out
+        return kernel_calls.poly_eval(as_points(pts), self)
 
     def eval_with_domain(
         self, pts: FloatArray, rect: FloatArray, tol: float
     ) -> tuple[FloatArray, NDArray[np.bool_]]:
         """Outputs and an out-of-domain mask: True where the image leaves ``rect``."""
-        pts = as_points(pts)
-        out = np.empty_like(pts)
-        ood = np.empty(pts.shape[0], dtype=np.bool_)
-        kernels.run(
-            "poly_eval_rect",
-            self.degree,
-            pts.shape[0],
-            pts,
-            self._kwin,
-            self._kc,
-            rect,
-            tol,
-            out,
-            ood,
-        )
-        return out, ood
+        return kernel_calls.poly_eval_rect(as_points(pts), self, rect, tol)
 
     def eval_point(self, u: float, v: float) -> tuple[float, float]:
         """One point in plain Python (Horner): faster than any kernel call for N = 1."""

@@ -11,7 +11,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import kernels
+from .. import kernel_calls
 from ..domain import Domain, rectangle_boundary
 from ..errors import OutOfDomainError, ParameterError
 from ..lattice import Lattice
@@ -154,9 +154,7 @@ class CalibrationModel(ABC):
         return DOMAIN_TOLERANCE_STEPS * min(self.lattice.step_x, self.lattice.step_y)
 
     def _inverse_domain(self, pts: FloatArray) -> BoolArray:
-        ood = np.empty(pts.shape[0], dtype=np.bool_)
-        kernels.run("rect_ood", 0, pts.shape[0], pts, self.lattice.rect, self.domain_tolerance, ood)
-        return ood
+        return kernel_calls.rect_ood(pts, self.lattice.rect, self.domain_tolerance)
 
     @property
     def conditioning(self) -> dict[str, Any]:
@@ -166,25 +164,14 @@ class CalibrationModel(ABC):
 def newton_poly(
     forward: Poly2D, targets: FloatArray, start: FloatArray, orient: float
 ) -> tuple[FloatArray, BoolArray]:
-    out = np.empty_like(targets)
-    bad = np.empty(targets.shape[0], dtype=np.bool_)
-    kernels.run(
-        "poly_newton",
-        forward.degree,
-        targets.shape[0],
+    return kernel_calls.poly_newton(
         targets,
-        np.ascontiguousarray(start),
-        forward._kwin,
-        forward._kc,
-        forward._kcs,
-        forward._kct,
-        orient,
-        newton_tolerance(forward.window),
-        NEWTON_MAXIT,
-        out,
-        bad,
+        start,
+        forward,
+        orient=orient,
+        tol=newton_tolerance(forward.window),
+        maxit=NEWTON_MAXIT,
     )
-    return out, bad
 
 
 def newton_tolerance(window: Window) -> float:

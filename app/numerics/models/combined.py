@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .. import kernels
+from .. import kernel_calls
 from ..lattice import Lattice, NodeData
 from ..poly import Conditioning, Poly2D, fit_poly
 from .base import (
@@ -109,54 +109,29 @@ class CombinedModel(CalibrationModel):
         return FIXED_POINT_TOL * (1.0 + self.lattice.span)
 
     def _forward(self, pts: FloatArray) -> TransformResult:
-        n = pts.shape[0]
-        out = np.empty_like(pts)
-        ood = np.empty(n, dtype=np.bool_)
-        bad = np.empty(n, dtype=np.bool_)
-        lat = self.lattice
         if self._patches is None:
             p, tab = self.forward_base, self.forward_table
             assert isinstance(p, Poly2D) and isinstance(tab, ResidualTable)
-            kernels.run(
-                "combined_forward",
-                p.degree,
-                n,
+            out, ood, bad = kernel_calls.combined_forward(
                 pts,
-                p._kwin,
-                p._kc,
-                lat.kernel_array,
-                tab.idx_x,
-                tab.idx_y,
-                float(tab.step),
-                tab.values,
-                self._rect,
-                self._dom_tol,
-                self._fixed_point_tol,
-                FIXED_POINT_MAXIT,
-                out,
-                ood,
-                bad,
+                p,
+                tab,
+                self.lattice,
+                rect=self._rect,
+                domain_tol=self._dom_tol,
+                tol=self._fixed_point_tol,
+                maxit=FIXED_POINT_MAXIT,
             )
-            return TransformResult(out, ood, bad)
-        patches = self._patches
-        kernels.run(
-            "patch_fixed_point",
-            0,
-            n,
-            self.forward_base(pts),
-            lat.kernel_array,
-            patches.idx_x,
-            patches.idx_y,
-            float(patches.step),
-            patches.coef,
-            self._rect,
-            self._dom_tol,
-            self._fixed_point_tol,
-            FIXED_POINT_MAXIT,
-            out,
-            ood,
-            bad,
-        )
+        else:
+            out, ood, bad = kernel_calls.patch_fixed_point(
+                self.forward_base(pts),
+                self._patches,
+                self.lattice,
+                rect=self._rect,
+                domain_tol=self._dom_tol,
+                tol=self._fixed_point_tol,
+                maxit=FIXED_POINT_MAXIT,
+            )
         return TransformResult(out, ood, bad)
 
     def _inverse_fit(self, pts: FloatArray) -> TransformResult:

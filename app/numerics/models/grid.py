@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import kernels
+from .. import kernel_calls, kernels
 from ..domain import Domain, lattice_boundary
 from ..errors import EstimationError
 from ..lattice import Lattice, NodeData
@@ -98,55 +98,19 @@ class GridModel(CalibrationModel):
         return np.argwhere(self._folded).tolist()
 
     def _forward(self, pts: FloatArray) -> TransformResult:
-        n = pts.shape[0]
-        out = np.empty_like(pts)
-        ood = np.empty(n, dtype=np.bool_)
-        bad = np.empty(n, dtype=np.bool_)
-        lat = self.lattice
-        loc = self.locator
-        kernels.run(
-            "grid_forward",
-            loc.degree,
-            n,
-            pts,
-            loc._kwin,
-            loc._kc,
-            lat.kernel_array,
-            lat.cols,
-            lat.rows,
-            self._cells,
-            self._folded,
-            CELL_TOL,
-            out,
-            ood,
-            bad,
+        out, ood, bad = kernel_calls.grid_forward(
+            pts, self.locator, self.lattice, self._cells, self._folded, tol=CELL_TOL
         )
         # The walk flags anything outside the cells; the domain keeps a tolerance band.
         if ood.any():
-            outside = np.empty(n, dtype=np.bool_)
-            kernels.run("rect_ood", 0, n, out, self.lattice.rect, self.domain_tolerance, outside)
-            ood &= outside
+            ood &= kernel_calls.rect_ood(out, self.lattice.rect, self.domain_tolerance)
         return TransformResult(out, ood, bad)
 
     def _inverse_fit(self, pts: FloatArray) -> TransformResult:
-        n = pts.shape[0]
-        out = np.empty_like(pts)
-        ood = np.empty(n, dtype=np.bool_)
-        lat = self.lattice
-        kernels.run(
-            "grid_inverse",
-            0,
-            n,
-            pts,
-            lat.kernel_array,
-            lat.cols,
-            lat.rows,
-            self.table,
-            DOMAIN_TOLERANCE_STEPS,
-            out,
-            ood,
+        out, ood = kernel_calls.grid_inverse(
+            pts, self.lattice, self.table, tol=DOMAIN_TOLERANCE_STEPS
         )
-        return TransformResult(out, ood, np.zeros(n, dtype=np.bool_))
+        return TransformResult(out, ood, np.zeros(pts.shape[0], dtype=np.bool_))
 
     def _inverse_exact(self, pts: FloatArray) -> TransformResult:
         # The table interpolation *is* the exact inverse of the cell-wise forward map.

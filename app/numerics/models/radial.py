@@ -31,7 +31,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from .. import kernels
+from .. import kernel_calls
 from ..errors import EstimationError, ParameterError
 from ..lattice import Lattice, NodeData
 from ..poly import as_points
@@ -96,19 +96,13 @@ class RadialMap:
         return 2 + len(self.radial) + (2 if self.tangential is not None else 0) + 6
 
     def __call__(self, pts: object) -> FloatArray:
-        pts = as_points(pts)
-        out = np.empty_like(pts)
-        kernels.run("radial_eval", 0, pts.shape[0], pts, self._rp, out)
-        return out
+        return kernel_calls.radial_eval(as_points(pts), self)
 
     def eval_with_domain(
         self, pts: FloatArray, rect: FloatArray, tol: float
     ) -> tuple[FloatArray, BoolArray]:
         """Outputs and an out-of-domain mask: True where the image leaves ``rect``."""
-        out = np.empty_like(pts)
-        ood = np.empty(pts.shape[0], dtype=np.bool_)
-        kernels.run("radial_eval_rect", 0, pts.shape[0], pts, self._rp, rect, tol, out, ood)
-        return out, ood
+        return kernel_calls.radial_eval_rect(pts, self, rect, tol)
 
     def eval_point(self, u: float, v: float) -> tuple[float, float]:
         """One point in plain Python, rounding exactly as the kernel does."""
@@ -149,22 +143,9 @@ class RadialMap:
         self, targets: FloatArray, start: FloatArray, orient: float
     ) -> tuple[FloatArray, BoolArray]:
         """Inputs u with R(u) = targets, by Newton from ``start``; flags failures."""
-        out = np.empty_like(targets)
-        bad = np.empty(targets.shape[0], dtype=np.bool_)
-        kernels.run(
-            "radial_newton",
-            0,
-            targets.shape[0],
-            targets,
-            np.ascontiguousarray(start),
-            self._rp,
-            orient,
-            self.newton_tolerance(),
-            NEWTON_MAXIT,
-            out,
-            bad,
+        return kernel_calls.radial_newton(
+            targets, start, self, orient=orient, tol=self.newton_tolerance(), maxit=NEWTON_MAXIT
         )
-        return out, bad
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -11,7 +11,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import NDArray
 
-from .. import kernels
+from .. import kernel_calls
 from ..errors import ParameterError
 from ..lattice import Lattice
 from .base import BoolArray, FloatArray, freeze
@@ -48,18 +48,7 @@ class ResidualTable:
 
     def add_to(self, lattice: Lattice, pts: FloatArray, out: FloatArray) -> None:
         """out += D(pts) for (N, 2) ideal-plane positions."""
-        kernels.run(
-            "table_add",
-            0,
-            pts.shape[0],
-            pts,
-            lattice.kernel_array,
-            self.idx_x,
-            self.idx_y,
-            float(self.step),
-            self.values,
-            out,
-        )
+        kernel_calls.table_add(pts, self, lattice, out)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -240,18 +229,7 @@ class PatchTable:
 
     def add_to(self, lattice: Lattice, pts: FloatArray, out: FloatArray) -> None:
         """out += T(pts) for (N, 2) ideal-plane positions."""
-        kernels.run(
-            "patch_add",
-            0,
-            pts.shape[0],
-            pts,
-            lattice.kernel_array,
-            self.idx_x,
-            self.idx_y,
-            float(self.step),
-            self.coef,
-            out,
-        )
+        kernel_calls.patch_add(pts, self, lattice, out)
 
     def to_dict(self) -> dict[str, Any]:
         return {
