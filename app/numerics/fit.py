@@ -15,19 +15,21 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from .crossval import CrossValidation, cross_validate
 from .errors import CalibrationError, EstimationError
 from .lattice import NodeData
 from .methods import fit_model
-from .models import CalibrationModel
+from .models import CalibrationModel, PolynomialModel, RadialModel
 from .params import FitParams
 from .plate import Measurement
 from .poly import CONDITION_WARN
 from .report import accuracy_report, summary_of
 from .selection import select
 from .stability import linnik_test
+from .uncertainty import ALPHA, Outlier, find_outliers, reading_noise, uncertainty_of
 
 __all__ = ["FitResult", "acceptance", "fit", "fit_model", "model_problems"]
 
@@ -87,6 +89,13 @@ def acceptance(summary: dict[str, Any], params: FitParams) -> list[str]:
         reasons.append(
             f"{which}forward R_max {r_max:.3f} µm exceeds max_r_max_um {params.max_r_max_um}"
         )
+    u_max = fwd.get("u_max")
+    limit = params.max_uncertainty_um
+    if limit is not None and u_max is not None and u_max > limit:
+        reasons.append(
+            f"largest forward standard uncertainty {u_max:.3f} µm exceeds "
+            f"max_uncertainty_um {limit}"
+        )
     return reasons
 
 
@@ -138,6 +147,19 @@ def _fit(
             cv = cross_validate(data, params)
         except CalibrationError as exc:  # a fold without enough nodes for the method
             cv = exc
+    outliers: list[Outlier] = []
+    n_nodes = int(data.valid.sum())
+    outlier_cap = int(params.max_outlier_fraction * n_nodes) + 1
+    if params.outliers != "keep" and isinstance(cv, CrossValidation):
+        outliers, cleaned, cleaned_cv = find_outliers(data, params, cv, outlier_cap)
+        if outliers and params.outliers == "reject":
+            t0 = time.perf_counter()
+            data, cv = cleaned, cleaned_cv
+            model = fit_model(data, params)
+            fit_time += time.perf_counter() - t0
+    if isinstance(cv, CrossValidation):
+        noise, source = reading_noise(measurement, data, _own_residuals(model, data))
+        model = model.with_uncertainty(uncertainty_of(model, data, params, cv, noise, source))
 
     report: dict[str, Any] = {
         "plate": measurement.plate.to_dict(),
@@ -152,6 +174,17 @@ def _fit(
     fit_report = getattr(model, "fit_report", None)
     if fit_report is not None:
         report["radial"] = fit_report
+    report["outliers"] = [o.to_dict() for o in outliers]
+    report["outlier_test"] = {
+        "mode": params.outliers,
+        "false_alarm_rate": ALPHA,
+        "rule": "held-out residual standardised by 1.4826·MAD per coordinate; a node is "
+        "misplaced when P(χ²(2) > t) < false_alarm_rate / nodes, worst first, retested "
+        "without it",
+    }
+    report["nodes"]["outlier"] = _outlier_mask(report, outliers)
+    if model.uncertainty is not None:
+        report["uncertainty"] = model.uncertainty.to_dict()
     if stability is None:
         stability = linnik_test(measurement.samples, params.stability_p).to_dict()
     report["stability"] = stability
@@ -159,7 +192,36 @@ def _fit(
         report["selection"] = selection
     summary = summary_of(report)
     reasons = model_problems(model, report) + acceptance(summary, params)
+    if len(outliers) >= outlier_cap:
+        reasons.append(
+            f"{len(outliers)} or more misplaced crosses (more than max_outlier_fraction "
+            f"{params.max_outlier_fraction} of the {n_nodes} nodes): "
+            "the plate or its measurement is damaged"
+        )
     return FitResult(model, params, report, summary, not reasons, reasons)
+
+
+def _own_residuals(model: CalibrationModel, data: NodeData) -> Any:
+    """(rows, cols, 2) inverse residuals of a fitted (not interpolating) model, device
+    units, scaled back to the noise they leave (÷ √(1 − terms/nodes)); else None."""
+    if isinstance(model, PolynomialModel):
+        terms = model.inverse_poly.n_terms
+    elif isinstance(model, RadialModel):
+        terms = model.inverse_map.n_params
+    else:
+        return None
+    U, X, _, rows, cols = data.flat()
+    res = np.full((*data.shape, 2), np.nan)
+    res[rows, cols] = U - model.inverse(X, exact=False).points
+    return res / np.sqrt(max(1.0 - terms / rows.size, 0.05))
+
+
+def _outlier_mask(report: dict[str, Any], outliers: list[Outlier]) -> list[list[bool]]:
+    rows, cols = report["plate"]["rows"], report["plate"]["cols"]
+    mask = [[False] * cols for _ in range(rows)]
+    for o in outliers:
+        mask[o.row][o.col] = True
+    return mask
 
 
 def _heldout(cv: CrossValidation | CalibrationError) -> dict[str, Any]:

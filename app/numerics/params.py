@@ -55,6 +55,13 @@ class FitParams:
     #: or ``spline``: a smoothing spline at every node, smoothing chosen by GCV).
     combined_base: CombinedBase = "poly"
     residual_interpolant: ResidualInterpolant = "bilinear"
+    #: Misplaced crosses: ``reject`` (left out of the fit and listed), ``flag`` (listed,
+    #: kept) or ``keep`` (not tested); more than ``max_outlier_fraction`` of the nodes
+    #: rejects the calibration.
+    outliers: Literal["reject", "flag", "keep"] = "reject"
+    max_outlier_fraction: float = 0.05
+    #: Threshold on the largest forward standard uncertainty over the plate, µm.
+    max_uncertainty_um: float | None = None
 
     def __post_init__(self) -> None:
         _check_choice("method", self.method, METHODS)
@@ -65,7 +72,7 @@ class FitParams:
         _check_choice("weights", self.weights, ("uniform", "inverse_variance"))
         _check_choice("inverse", self.inverse, ("fit", "exact"))
         _check_choice("extrapolation", self.extrapolation, ("flag", "nan", "error"))
-        for name in ("max_s_r_um", "max_r_max_um"):
+        for name in ("max_s_r_um", "max_r_max_um", "max_uncertainty_um"):
             value = getattr(self, name)
             if value is not None and (
                 not _is_number(value) or not math.isfinite(value) or value <= 0
@@ -84,6 +91,13 @@ class FitParams:
                     f"{name} must be true or false, got {getattr(self, name)!r}", name
                 )
         _check_int("radial_terms", self.radial_terms, 1, 4)
+        _check_choice("outliers", self.outliers, ("reject", "flag", "keep"))
+        f = self.max_outlier_fraction
+        if not _is_number(f) or not 0.0 <= f <= 0.5:
+            raise ParameterError(
+                f"max_outlier_fraction must be a number in [0, 0.5], got {f!r}",
+                "max_outlier_fraction",
+            )
         _check_choice("combined_base", self.combined_base, ("poly", "radial"))
         _check_choice("residual_interpolant", self.residual_interpolant, ("bilinear", "spline"))
         if (

@@ -295,15 +295,26 @@ def radial_newton(
 
 
 @njit(inline="always", cache=True)
-def _patch(lat, idx_x, idx_y, k, coef, x, y):  # pragma: no cover - compiled
-    """The table's two outputs at the ideal-plane point (x, y)."""
+def _patch_cell(lat, idx_x, idx_y, k, x, y):  # pragma: no cover - compiled
+    """Cell (cx, cy) of the ideal-plane point (x, y) and its local (s, t).
+
+    A step-1 table (every spline) has unit cells: no division at all."""
     fx = (x - lat[0]) * lat[2]
     fy = (y - lat[1]) * lat[3]
+    if k == 1.0:
+        cxf = min(idx_x.shape[0] - 2.0, max(0.0, np.floor(fx)))
+        cyf = min(idx_y.shape[0] - 2.0, max(0.0, np.floor(fy)))
+        return int(cxf), int(cyf), fx - cxf, fy - cyf
     cx = int(min(idx_x.shape[0] - 2.0, max(0.0, np.floor(fx / k))))
     cy = int(min(idx_y.shape[0] - 2.0, max(0.0, np.floor(fy / k))))
     s = (fx - idx_x[cx]) / (idx_x[cx + 1] - idx_x[cx])
     t = (fy - idx_y[cy]) / (idx_y[cy + 1] - idx_y[cy])
-    c = coef[cy, cx]
+    return cx, cy, s, t
+
+
+@njit(inline="always", cache=True)
+def _patch_eval(c, s, t):  # pragma: no cover - compiled
+    """The two outputs of one cell's bicubic polynomials ``c`` (32,) at local (s, t)."""
     r0 = ((c[3] * s + c[2]) * s + c[1]) * s + c[0]
     r1 = ((c[7] * s + c[6]) * s + c[5]) * s + c[4]
     r2 = ((c[11] * s + c[10]) * s + c[9]) * s + c[8]
@@ -313,6 +324,13 @@ def _patch(lat, idx_x, idx_y, k, coef, x, y):  # pragma: no cover - compiled
     q2 = ((c[27] * s + c[26]) * s + c[25]) * s + c[24]
     q3 = ((c[31] * s + c[30]) * s + c[29]) * s + c[28]
     return ((r3 * t + r2) * t + r1) * t + r0, ((q3 * t + q2) * t + q1) * t + q0
+
+
+@njit(inline="always", cache=True)
+def _patch(lat, idx_x, idx_y, k, coef, x, y):  # pragma: no cover - compiled
+    """The table's two outputs at the ideal-plane point (x, y)."""
+    cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, x, y)
+    return _patch_eval(coef[cy, cx], s, t)
 
 
 def patch_add(counter, n_blk, pts, lat, idx_x, idx_y, k, coef, out):  # pragma: no cover - compiled

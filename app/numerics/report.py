@@ -213,10 +213,13 @@ def summary_of(report: dict[str, Any]) -> dict[str, Any]:
     out = {}
     for d in ("forward", "inverse"):
         cv = held.get(d) or {}
+        largest = ((report.get("uncertainty") or {}).get(d) or {}).get("largest")
         out[d] = {
             **{k: report[d]["figures"][k] for k in keys},
             "s_R_cv": cv.get("s_R"),
             "R_max_cv": cv.get("R_max"),
+            # the largest standard uncertainty over the plate (forward µm, inverse device)
+            "u_max": largest,
         }
     return out
 

@@ -12,6 +12,7 @@ from typing import Any
 from . import models
 from .errors import ParameterError
 from .models import MODEL_TYPES, CalibrationModel
+from .uncertainty import Uncertainty
 
 FORMAT = "calib-model/1"
 
@@ -23,7 +24,10 @@ def dump_model(model: CalibrationModel) -> dict[str, Any]:
     domain of validity and the solver settings, so that an offline evaluator can
     reproduce the ``out_of_domain`` and ``not_converged`` flags too.
     """
-    return {"format": FORMAT, **model.to_dict(), "domain": _domain(model), "solver": SOLVER}
+    out = {"format": FORMAT, **model.to_dict(), "domain": _domain(model), "solver": SOLVER}
+    if model.uncertainty is not None:
+        out["uncertainty"] = model.uncertainty.to_dict()
+    return out
 
 
 SOLVER = {
@@ -70,4 +74,7 @@ def load_model(d: dict[str, Any]) -> CalibrationModel:
     if method not in MODEL_TYPES:
         raise ParameterError(f"unknown model method {method!r}", "method")
     # "domain" and "solver" are derived: from_dict reads the fitted parameters only.
-    return MODEL_TYPES[method].from_dict(d)  # type: ignore[attr-defined]
+    model: CalibrationModel = MODEL_TYPES[method].from_dict(d)  # type: ignore[attr-defined]
+    if d.get("uncertainty") is not None:
+        model = model.with_uncertainty(Uncertainty.from_dict(model.lattice, d["uncertainty"]))
+    return model

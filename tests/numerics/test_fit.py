@@ -9,6 +9,7 @@ from app.numerics.fit import fit
 from app.numerics.params import FitParams
 from app.numerics.plate import Measurement, Plate
 from app.numerics.serialize import dump_model
+from app.numerics.simulate import simulate_plate
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +22,7 @@ def misplaced() -> Measurement:
 
 
 def test_a_fold_is_rejected_with_the_cells_named(misplaced) -> None:
-    result = fit(misplaced, FitParams(method="interp"))
+    result = fit(misplaced, FitParams(method="interp", outliers="keep"))
     assert not result.accepted
     assert result.rejection_reasons[0].startswith(
         "2 table cells fold over (cells (2, 3), (3, 3); cell (i, j) spans rows i to i+1"
@@ -31,13 +32,41 @@ def test_a_fold_is_rejected_with_the_cells_named(misplaced) -> None:
 
 
 def test_non_converged_nodes_are_rejected_not_averaged(misplaced) -> None:
-    result = fit(misplaced, FitParams(method="combined", degree=3))
+    result = fit(misplaced, FitParams(method="combined", degree=3, outliers="keep"))
     assert not result.accepted
     assert (
         "the forward transform has no solution at 1 calibration nodes (first: (3, 4))"
         in (result.rejection_reasons[0])
     )
     assert np.isfinite(result.summary["forward"]["s_R"])
+
+
+@pytest.mark.parametrize("method", ["interp", "combined", "poly"])
+def test_the_misplaced_cross_is_found_and_left_out(misplaced, method) -> None:
+    result = fit(misplaced, FitParams(method=method, degree=3))
+    assert [(o["row"], o["col"]) for o in result.report["outliers"]] == [(3, 3)]
+    assert result.report["outliers"][0]["residual_um"][0] == pytest.approx(-14_000.0, rel=1e-6)
+    assert result.report["nodes"]["outlier"][3][3] and not result.report["nodes"]["valid"][3][3]
+    assert result.accepted, result.rejection_reasons
+    assert result.summary["forward"]["R_max"] < 1e-6  # the rest is an exact affine lattice
+    flagged = fit(misplaced, FitParams(method=method, degree=3, outliers="flag"))
+    assert [(o["row"], o["col"]) for o in flagged.report["outliers"]] == [(3, 3)]
+    assert flagged.report["nodes"]["valid"][3][3]  # listed, kept in the fit
+
+
+def test_too_many_misplaced_crosses_reject_the_calibration(scanner) -> None:
+    sim = simulate_plate(
+        scanner.measurement.plate, scanner.device, seed=5, outliers=12, outlier_um=60.0
+    )
+    result = fit(sim.measurement, FitParams(method="poly", degree=4, max_outlier_fraction=0.02))
+    assert not result.accepted
+    n = int(sim.measurement.valid.sum())
+    cap = int(0.02 * n) + 1
+    assert len(result.report["outliers"]) == cap
+    assert result.rejection_reasons[-1] == (
+        f"{cap} or more misplaced crosses (more than max_outlier_fraction 0.02 of the {n} "
+        "nodes): the plate or its measurement is damaged"
+    )
 
 
 def test_thresholds_reject(scanner) -> None:

@@ -4,9 +4,11 @@ the :class:`CalibrationModel` interface, the Newton solver settings and helpers.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,6 +51,8 @@ class TransformResult:
     points: FloatArray
     out_of_domain: BoolArray
     not_converged: BoolArray
+    #: (N, 2) standard uncertainty per output coordinate, when asked for.
+    uncertainty: FloatArray | None = None
 
 
 def apply_policy(result: TransformResult, policy: str) -> TransformResult:
@@ -100,24 +104,58 @@ class CalibrationModel(ABC):
     @abstractmethod
     def to_dict(self) -> dict[str, Any]: ...
 
-    def forward(self, points: object, extrapolation: str = "flag") -> TransformResult:
-        """(N, 2) device coordinates → (N, 2) plate mm, with domain and convergence flags."""
+    #: The uncertainty maps (``app.numerics.uncertainty.Uncertainty``) of a fitted or
+    #: loaded calibration; None for a bare model.
+    uncertainty: Any = None
+
+    def with_uncertainty(self, uncertainty: Any) -> Self:
+        """A copy of this (immutable) model carrying ``uncertainty``."""
+        clone = copy.copy(self)
+        object.__setattr__(clone, "uncertainty", uncertainty)
+        return clone
+
+    def forward(
+        self, points: object, extrapolation: str = "flag", uncertainty: bool = False
+    ) -> TransformResult:
+        """(N, 2) device coordinates → (N, 2) plate mm, with domain and convergence flags.
+
+        ``uncertainty``: also the (N, 2) standard uncertainty of each result, mm.
+        """
         pts = as_points(points)
         res = self._forward(pts)
-        return _finish(res.points, res.out_of_domain, res.not_converged, extrapolation)
+        out = _finish(res.points, res.out_of_domain, res.not_converged, extrapolation)
+        return self._uncertain(out, "forward", out.points) if uncertainty else out
 
     def inverse(
-        self, points: object, extrapolation: str = "flag", exact: bool | None = None
+        self,
+        points: object,
+        extrapolation: str = "flag",
+        exact: bool | None = None,
+        uncertainty: bool = False,
     ) -> TransformResult:
         """(N, 2) plate mm → (N, 2) device coordinates.
 
         ``exact`` (default: the model's inverse mode) solves forward(u) = x by Newton
-        instead of using the separately fitted inverse.
+        instead of using the separately fitted inverse. ``uncertainty``: also the
+        (N, 2) standard uncertainty of each result, device units.
         """
         pts = as_points(points)
         use_exact = (self.inverse_mode == "exact") if exact is None else exact
         res = self._inverse_exact(pts) if use_exact else self._inverse_fit(pts)
-        return _finish(res.points, res.out_of_domain, res.not_converged, extrapolation)
+        out = _finish(res.points, res.out_of_domain, res.not_converged, extrapolation)
+        return self._uncertain(out, "inverse", pts) if uncertainty else out
+
+    def _uncertain(
+        self, result: TransformResult, direction: str, plate_points: FloatArray
+    ) -> TransformResult:
+        if self.uncertainty is None:
+            raise ParameterError(
+                "this calibration has no uncertainty maps (it was made before they existed)",
+                "uncertainty",
+            )
+        u = getattr(self.uncertainty, direction).at(plate_points)
+        u[~np.isfinite(result.points).all(axis=1)] = np.nan
+        return dataclasses.replace(result, uncertainty=u)
 
     def forward_point(self, u: float, v: float) -> tuple[float, float, bool]:
         """One point, the low-latency path: (x, y, in_domain)."""

@@ -1,0 +1,373 @@
+"""Trust in a calibration: the uncertainty of a transformed point, and misplaced crosses.
+
+Uncertainty (SPEC 4.7; GUM standard uncertainty, 1σ, per output coordinate). The
+error of a transformed point is the fitted transform's error there: the measurement
+noise the fit propagates, plus the model's own error where it cannot follow the
+device. Per output coordinate c and plate node i,
+
+    u_c(i)² = σ_c² · h_i + b_c²,
+
+- σ_c² the variance of the node readings the fit sees (the node means): pooled from
+  the repetitions' variances where the plate was measured more than once, otherwise
+  from the second differences along rows and columns of the residuals of a low-degree
+  fit (a smooth distortion has almost none, noise has Var = 6σ²); in the forward
+  direction mapped to plate mm by the device's scale;
+- h_i the leverage of node i: exact for the polynomial (the hat matrix of its
+  weighted design) and the radial model (of its Jacobian at the solution); for the
+  refitted methods, the mean leverage the cross-validation implies
+  (h̄ = 1 − Σ e_fit·e_cv / Σ e_cv², exact for a linear smoother; 1 for interpolation);
+- b_c² the model error, from the cross-validation: held out, a node's residual has
+  E e_cv² = σ² + Var(prediction) + bias², so b² = mean e_cv² − σ² (1 + mean h), counted
+  only beyond twice its standard error (below that it is the estimate's own sampling
+  noise: a correct model would otherwise be given a model error it does not have).
+
+The node values are tabulated on the plate lattice (``UncertaintyMap``) and
+interpolated bilinearly at the plate position of a point — the output of a forward
+transform, the input of an inverse one — clamped to the plate: one table lookup per
+point, paid only when asked for, and exported with the model.
+
+Misplaced crosses (SPEC 4.8). Each node's cross-validated (held-out) residual is
+standardised by a robust scale per coordinate (1.4826 · MAD), t = Σ_c (e_c / s_c)²,
+≈ χ²(2) on a clean plate. The worst node is declared misplaced when its tail
+probability exp(−t/2) is below α/n (Bonferroni over the n nodes, α = :data:`ALPHA`:
+on a clean plate the chance that any node is listed is at most α), then the test is
+repeated without it, so one bad node cannot hide another.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import kernel_calls
+from .bases import vander2d
+from .crossval import CrossValidation, cross_validate
+from .errors import CalibrationError
+from .lattice import Lattice, NodeData
+from .models import CalibrationModel
+from .models.radial import fit_radial_map
+from .models.residual import ResidualTable, coarse_indices, harmonic_fill
+from .params import FitParams
+from .plate import Measurement
+from .poly import Window, fit_poly
+from .report import UM_PER_MM
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+#: Plate-level false-alarm rate of the misplaced-cross test on a clean plate.
+ALPHA = 0.01
+#: Consistency factor of the median absolute deviation for a normal distribution.
+MAD_SCALE = 1.4826
+#: Smallest scale of held-out residuals the test divides by, µm (0.1 nm).
+SCALE_FLOOR_UM = 1e-4
+
+
+@dataclass(frozen=True, eq=False)
+class UncertaintyMap:
+    """Standard uncertainty at the plate nodes of one direction, interpolated between.
+
+    ``values`` (rows, cols, 2): u_x, u_y (forward, mm) or u_u, u_v (inverse, device
+    units) at each node.
+    """
+
+    lattice: Lattice
+    values: FloatArray
+
+    def __post_init__(self) -> None:
+        values = np.ascontiguousarray(self.values, dtype=np.float64)
+        values.setflags(write=False)
+        object.__setattr__(self, "values", values)
+        # The node values as a step-1 bilinear table: the kernels' table lookup.
+        table = ResidualTable(
+            1,
+            coarse_indices(self.lattice.cols, 1),
+            coarse_indices(self.lattice.rows, 1),
+            values,
+            np.zeros(values.shape[:2], dtype=bool),
+        )
+        object.__setattr__(self, "_table", table)
+
+    def at(self, plate_points: FloatArray) -> FloatArray:
+        """(N, 2) uncertainty at (N, 2) plate positions (mm), clamped to the plate."""
+        r = self.lattice.rect
+        pts = np.empty_like(plate_points)
+        np.clip(plate_points[:, 0], r[0], r[1], out=pts[:, 0])
+        np.clip(plate_points[:, 1], r[2], r[3], out=pts[:, 1])
+        out = np.zeros_like(pts)
+        kernel_calls.table_add(pts, self._table, self.lattice, out)  # type: ignore[attr-defined]
+        return out
+
+    @property
+    def largest(self) -> float:
+        return float(np.nanmax(np.hypot(self.values[..., 0], self.values[..., 1])))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"values": self.values.tolist()}
+
+    @classmethod
+    def from_dict(cls, lattice: Lattice, d: dict[str, Any]) -> UncertaintyMap:
+        return cls(lattice, np.array(d["values"], dtype=np.float64))
+
+
+@dataclass(frozen=True, eq=False)
+class Uncertainty:
+    """Both directions' maps and how they were made."""
+
+    forward: UncertaintyMap  # mm
+    inverse: UncertaintyMap  # device units
+    info: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "forward": {**self.forward.to_dict(), "unit": "mm", **self.info["forward"]},
+            "inverse": {**self.inverse.to_dict(), "unit": "device", **self.info["inverse"]},
+            "noise_source": self.info["noise_source"],
+            "evaluation": (
+                "bilinear interpolation of the node values on the plate lattice at the "
+                "point's plate position (forward: the transformed point, inverse: the "
+                "input), clamped to the plate rectangle"
+            ),
+        }
+
+    @classmethod
+    def from_dict(cls, lattice: Lattice, d: dict[str, Any]) -> Uncertainty:
+        info: dict[str, Any] = {"noise_source": d.get("noise_source")}
+        for name in ("forward", "inverse"):
+            info[name] = {k: v for k, v in d[name].items() if k not in ("values", "unit")}
+        return cls(
+            UncertaintyMap.from_dict(lattice, d["forward"]),
+            UncertaintyMap.from_dict(lattice, d["inverse"]),
+            info,
+        )
+
+
+# --------------------------------------------------------------------------- noise
+
+
+def reading_noise(
+    measurement: Measurement, data: NodeData, own_residuals: FloatArray | None = None
+) -> tuple[FloatArray, str]:
+    """(2,) variance of the node means in device units per coordinate, and its source.
+
+    ``own_residuals`` (rows, cols, 2): the calibration's inverse residuals (device
+    units, NaN where missing), a second single-reading estimate when the model does
+    not interpolate (see :func:`difference_noise`).
+    """
+    counts = measurement.counts
+    repeated = data.valid & (counts >= 2)
+    if measurement.repetitions >= 2 and repeated.sum() >= 3:
+        var = measurement.variance[repeated] / counts[repeated][:, None]
+        return np.nanmean(var, axis=0), "repetitions"
+    estimates = [difference_noise(_low_degree_residuals(data), per_axis=True)]
+    if own_residuals is not None and np.nanmax(np.abs(own_residuals)) > 0:
+        estimates.append(difference_noise(own_residuals, per_axis=False))
+    # Systematic residue between nodes (a distortion no model follows) inflates a
+    # difference estimate and never deflates it: the smallest is the most faithful.
+    return np.min(np.stack(estimates), axis=0), "second differences"
+
+
+def _low_degree_residuals(data: NodeData) -> FloatArray:
+    U, X, w, rows, cols = data.flat()
+    deg = 1
+    for candidate in (3, 2):
+        if (
+            np.unique(rows).size > candidate
+            and np.unique(cols).size > candidate
+            and rows.size > 3 * candidate * candidate
+        ):
+            deg = candidate
+            break
+    res = np.full((*data.shape, 2), np.nan)
+    res[rows, cols] = U - fit_poly(X, U, w, deg, "legendre", what="noise estimate").poly(X)
+    return res
+
+
+def difference_noise(res: FloatArray, per_axis: bool) -> FloatArray:
+    """(2,) noise variance from second differences of a (rows, cols, 2) residual grid.
+
+    (r₋ − 2r + r₊)/√6 has the noise's variance and almost none of a smooth residue;
+    robustly (the median of χ²(1) is 0.4549 σ²); ``per_axis``: along each axis
+    separately, the smaller of the two (a residue that varies along one axis only
+    leaves the other clean), else both axes pooled.
+    """
+    pseudo: list[FloatArray] = []
+    for axis in (0, 1):
+        a = np.moveaxis(res, axis, 0)
+        if a.shape[0] < 3:
+            continue
+        d2 = ((a[:-2] - 2 * a[1:-1] + a[2:]) / math.sqrt(6.0)).reshape(-1, 2)
+        d2 = d2[np.isfinite(d2).all(axis=1)]
+        if d2.shape[0] >= 3:
+            pseudo.append(d2)
+    if not pseudo:
+        return np.asarray(np.nanmean(res.reshape(-1, 2) ** 2, axis=0))
+    if not per_axis:
+        pseudo = [np.concatenate(pseudo)]
+    return np.asarray(np.min([np.median(p**2, axis=0) / 0.45494 for p in pseudo], axis=0))
+
+
+# --------------------------------------------------------------------------- leverage
+
+
+def _poly_leverage(inputs: FloatArray, w: FloatArray, degree: int) -> FloatArray:
+    s, t = Window.of(inputs).normalise(inputs)
+    q, _ = np.linalg.qr(vander2d(s, t, degree, "legendre") * np.sqrt(w)[:, None])
+    h = np.sum(q**2, axis=1)
+    return np.stack([h, h], axis=1)
+
+
+def _radial_leverage(
+    inputs: FloatArray, outputs: FloatArray, w: FloatArray, p: FitParams
+) -> FloatArray:
+    fit = fit_radial_map(inputs, outputs, w, p.radial_terms, p.tangential)
+    q, _ = np.linalg.qr(fit.jacobian)
+    h: FloatArray = np.sum(q**2, axis=1)
+    n = inputs.shape[0]
+    return np.stack([h[:n], h[n:]], axis=1)
+
+
+def _mean_leverage(fit_res: FloatArray, cv_res: FloatArray) -> FloatArray:
+    """(2,) h̄ = 1 − Σ e_fit e_cv / Σ e_cv² per coordinate (linear smoother identity)."""
+    ok = np.isfinite(cv_res).all(axis=1) & np.isfinite(fit_res).all(axis=1)
+    num = np.sum(fit_res[ok] * cv_res[ok], axis=0)
+    den = np.sum(cv_res[ok] ** 2, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        h = 1.0 - np.where(den > 0, num / den, 0.0)
+    return np.clip(h, 0.0, 1.0)
+
+
+def _leverages(
+    data: NodeData, params: FitParams, fit_res: tuple[FloatArray, FloatArray], cv: CrossValidation
+) -> tuple[FloatArray, FloatArray]:
+    """(n, 2) leverage of each valid node, forward and inverse."""
+    U, X, w, _, _ = data.flat()
+    try:
+        if params.method == "poly":
+            return _poly_leverage(U, w, params.degree), _poly_leverage(X, w, params.degree)
+        if params.method == "radial":
+            return _radial_leverage(U, X, w, params), _radial_leverage(X, U, w, params)
+    except CalibrationError:
+        pass
+    n = U.shape[0]
+    hf = _mean_leverage(fit_res[0], cv.forward / UM_PER_MM)
+    hi = _mean_leverage(fit_res[1], cv.inverse)
+    return np.tile(hf, (n, 1)), np.tile(hi, (n, 1))
+
+
+# --------------------------------------------------------------------------- maps
+
+
+def uncertainty_of(
+    model: CalibrationModel,
+    data: NodeData,
+    params: FitParams,
+    cv: CrossValidation,
+    noise_u: FloatArray,
+    noise_source: str,
+) -> Uncertainty:
+    """The uncertainty maps of a fitted calibration (see the module docstring)."""
+    U, X, w, rows, cols = data.flat()
+    fit_fwd = X - model.forward(U).points
+    fit_inv = U - model.inverse(X).points
+    h_fwd, h_inv = _leverages(data, params, (fit_fwd, fit_inv), cv)
+    # Device-unit noise in plate mm: through the affine part of the forward map.
+    A = fit_poly(U, X, w, 1, "legendre", what="device scale").poly.jacobian(U[:1])[0]
+    noise_x = (A**2) @ noise_u
+    maps: list[UncertaintyMap] = []
+    info: dict[str, Any] = {}
+    for name, noise, h, cv_res in (
+        ("forward", noise_x, h_fwd, cv.forward / UM_PER_MM),
+        ("inverse", noise_u, h_inv, cv.inverse),
+    ):
+        ok = np.isfinite(cv_res).all(axis=1)
+        sq = cv_res[ok] ** 2
+        mse = sq.mean(axis=0) if ok.sum() > 1 else np.zeros(2)
+        # The excess over noise counts as model error only beyond its own
+        # standard error: otherwise a correct model's estimate is pure sampling noise.
+        se = sq.std(axis=0, ddof=1) / np.sqrt(max(int(ok.sum()), 1)) if ok.sum() > 1 else 0.0
+        bias2 = np.maximum(0.0, mse - noise * (1.0 + h.mean(axis=0)) - se)
+        node = np.sqrt(noise[None, :] * h + bias2[None, :])
+        table = np.full((*data.shape, 2), np.nan)
+        table[rows, cols] = node
+        valid = data.valid
+        for c in range(2):
+            if not valid.all():
+                table[..., c] = harmonic_fill(table[..., c], valid)
+        maps.append(UncertaintyMap(data.lattice, table))
+        scale = UM_PER_MM if name == "forward" else 1.0
+        info[name] = {
+            "figures_unit": "um" if name == "forward" else "device",
+            "noise": (np.sqrt(noise) * scale).tolist(),
+            "model_error": (np.sqrt(bias2) * scale).tolist(),
+            "mean_leverage": h.mean(axis=0).tolist(),
+            "largest": maps[-1].largest * scale,
+        }
+    info["noise_source"] = noise_source
+    return Uncertainty(maps[0], maps[1], info)
+
+
+# --------------------------------------------------------------------------- outliers
+
+
+@dataclass(frozen=True)
+class Outlier:
+    row: int
+    col: int
+    residual_um: tuple[float, float]
+    score: float  # √t: the standardised held-out residual, in robust σ
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "row": self.row,
+            "col": self.col,
+            "residual_um": list(self.residual_um),
+            "score": self.score,
+        }
+
+
+def _scores(cv: CrossValidation) -> FloatArray:
+    """(n,) t = Σ_c (e_c / s_c)², s_c the robust scale of the held-out residuals."""
+    e = cv.forward
+    ok = np.isfinite(e).all(axis=1)
+    med = np.median(e[ok], axis=0)
+    # Floored at SCALE_FLOOR_UM: on noise-free data every residual is rounding.
+    s = np.maximum(MAD_SCALE * np.median(np.abs(e[ok] - med), axis=0), SCALE_FLOOR_UM)
+    t = np.sum(((e - med) / s) ** 2, axis=1)
+    return np.where(ok, t, 0.0)
+
+
+def threshold(n: int) -> float:
+    """t above which a node is misplaced: P(χ²(2) > t) = ALPHA / n."""
+    return -2.0 * math.log(ALPHA / max(n, 1))
+
+
+def find_outliers(
+    data: NodeData, params: FitParams, cv: CrossValidation, max_count: int
+) -> tuple[list[Outlier], NodeData, CrossValidation]:
+    """Misplaced crosses, worst first, with the data and cross-validation without them.
+
+    Stops at ``max_count`` (one more than the profile allows, so that the caller can
+    reject) or when no node exceeds the threshold.
+    """
+    found: list[Outlier] = []
+    while len(found) < max_count:
+        t = _scores(cv)
+        n = int(t.size)
+        k = int(np.argmax(t))
+        if n < 4 or t[k] <= threshold(n):
+            break
+        i, j = int(cv.rows[k]), int(cv.cols[k])
+        found.append(
+            Outlier(i, j, (float(cv.forward[k, 0]), float(cv.forward[k, 1])), math.sqrt(t[k]))
+        )
+        measured = np.array(data.measured)
+        weights = np.array(data.weights)
+        measured[i, j] = np.nan
+        weights[i, j] = 0.0
+        data = NodeData(data.lattice, measured, weights)
+        cv = cross_validate(data, params)
+    return found, data, cv
