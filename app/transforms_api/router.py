@@ -32,19 +32,23 @@ from app.transforms_api.cache import LoadedCalibration
 from app.transforms_api.service import (
     Selector,
     cached,
+    check_uncertainty_maps,
     is_accepted,
     parse_inverse_mode,
     parse_policy,
     parse_selector,
+    parse_uncertainty,
     resolve_and_load,
 )
 
 JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 NAMES = {"forward": (("u", "v"), ("x", "y")), "inverse": (("x", "y"), ("u", "v"))}
 QUERY_NAMES = {
-    "forward": ("version", "at", "extrapolation"),
-    "inverse": ("version", "at", "extrapolation", "inverse"),
+    "forward": ("version", "at", "extrapolation", "uncertainty"),
+    "inverse": ("version", "at", "extrapolation", "inverse", "uncertainty"),
 }
+#: Header of answers carrying uncertainties (binary and .npy: N × 4 columns).
+UNCERTAINTY_HEADER = {"X-Uncertainty": "included"}
 
 
 @cache
@@ -75,11 +79,16 @@ async def loaded_calibration(
 
 
 def transform_points(
-    entry: LoadedCalibration, direction: str, points: np.ndarray, policy: str, exact: bool | None
+    entry: LoadedCalibration,
+    direction: str,
+    points: np.ndarray,
+    policy: str,
+    exact: bool | None,
+    uncertainty: bool = False,
 ) -> TransformResult:
     if direction == "forward":
-        return entry.model.forward(points, extrapolation=policy)
-    return entry.model.inverse(points, extrapolation=policy, exact=exact)
+        return entry.model.forward(points, extrapolation=policy, uncertainty=uncertainty)
+    return entry.model.inverse(points, extrapolation=policy, exact=exact, uncertainty=uncertainty)
 
 
 def single_response(
@@ -88,8 +97,18 @@ def single_response(
     point: codecs.SinglePoint,
     policy: str,
     exact: bool | None,
+    uncertainty: bool = False,
 ) -> Response:
-    if exact is None:
+    sigma: list[float] | None = None
+    if uncertainty:
+        res = transform_points(
+            entry, direction, np.array([[point.a, point.b]]), "flag", exact, uncertainty=True
+        )
+        a, b = float(res.points[0, 0]), float(res.points[0, 1])
+        in_domain, not_converged = not bool(res.out_of_domain[0]), bool(res.not_converged[0])
+        assert res.uncertainty is not None
+        sigma = [float(res.uncertainty[0, 0]), float(res.uncertainty[0, 1])]
+    elif exact is None:
         fn = entry.model.forward_point if direction == "forward" else entry.model.inverse_point
         a, b, in_domain = fn(point.a, point.b)
         # The core returns NaN where an iterative solution failed (never a silent value).
@@ -103,6 +122,8 @@ def single_response(
             raise OutOfDomainError(1, [0], 1)
         if policy == "nan":
             a = b = float("nan")
+            if sigma is not None:
+                sigma = [float("nan"), float("nan")]
     out_a, out_b = NAMES[direction][1]
     accepted = is_accepted(entry)
     body: dict[str, Any] = {
@@ -115,13 +136,15 @@ def single_response(
     }
     if not_converged:
         body["not_converged"] = True
+    headers = {
+        "X-Calibration-Version": str(entry.version),
+        "X-Calibration-Accepted": "true" if accepted else "false",
+    }
+    if sigma is not None:
+        body["uncertainty"] = sigma
+        headers.update(UNCERTAINTY_HEADER)
     return Response(
-        orjson.dumps(body, option=JSON_OPTIONS),
-        media_type=codecs.JSON,
-        headers={
-            "X-Calibration-Version": str(entry.version),
-            "X-Calibration-Accepted": "true" if accepted else "false",
-        },
+        orjson.dumps(body, option=JSON_OPTIONS), media_type=codecs.JSON, headers=headers
     )
 
 
@@ -132,19 +155,35 @@ async def compute(
     policy: str,
     exact: bool | None,
     offload: int,
+    uncertainty: bool = False,
 ) -> TransformResult:
     if points.shape[0] >= offload:
-        return await run_in_threadpool(transform_points, entry, direction, points, policy, exact)
-    return transform_points(entry, direction, points, policy, exact)
+        return await run_in_threadpool(
+            transform_points, entry, direction, points, policy, exact, uncertainty
+        )
+    return transform_points(entry, direction, points, policy, exact, uncertainty)
 
 
 def batch_headers(entry: LoadedCalibration, res: TransformResult) -> dict[str, str]:
-    return {
+    headers = {
         "X-Calibration-Version": str(entry.version),
         "X-Calibration-Accepted": "true" if is_accepted(entry) else "false",
         "X-Out-Of-Domain-Count": str(int(res.out_of_domain.sum())),
         "X-Not-Converged-Count": str(int(res.not_converged.sum())),
     }
+    if res.uncertainty is not None:
+        headers.update(UNCERTAINTY_HEADER)
+    return headers
+
+
+def binary_rows(res: TransformResult) -> np.ndarray:
+    """N × 2 points, or N × 4 (points, then their uncertainties) when asked for."""
+    if res.uncertainty is None:
+        return np.ascontiguousarray(res.points, dtype="<f8")
+    out = np.empty((res.points.shape[0], 4), dtype="<f8")
+    out[:, :2] = res.points
+    out[:, 2:] = res.uncertainty
+    return out
 
 
 async def transform(request: Request, device_id: str, direction: str) -> Response:
@@ -152,14 +191,18 @@ async def transform(request: Request, device_id: str, direction: str) -> Respons
     check_role(principal, "reader")
     settings = request.app.state.settings
     query = request.query_params
+    uncertainty = False
     if query:
         check_query_names(query.keys(), QUERY_NAMES[direction])
+        uncertainty = parse_uncertainty(query.get("uncertainty"))
     selector = parse_selector(query.get("version"), query.get("at"))
     exact = parse_inverse_mode(query.get("inverse")) if direction == "inverse" else None
     media = codecs.media_type(request.headers.get("content-type"))
     body = await request.body()
     entry = await loaded_calibration(request, device_id, selector)
     policy = parse_policy(query.get("extrapolation"), entry.extrapolation)
+    if uncertainty:
+        check_uncertainty_maps(entry)
     limit = settings.max_batch_points
     transform_counter(direction, media).inc()
 
@@ -169,24 +212,22 @@ async def transform(request: Request, device_id: str, direction: str) -> Respons
         parsed = codecs.json_points(codecs.loads(body), NAMES[direction][0], limit, body)
         if isinstance(parsed, codecs.SinglePoint):
             points_counter(direction).inc()
-            return single_response(entry, direction, parsed, policy, exact)
+            return single_response(entry, direction, parsed, policy, exact, uncertainty)
         points = parsed
     elif media == codecs.OCTET:
         points = codecs.binary_points(body, limit)
     else:
         points = codecs.npy_points(body, limit)
 
-    res = await compute(entry, direction, points, policy, exact, settings.offload_points)
+    res = await compute(
+        entry, direction, points, policy, exact, settings.offload_points, uncertainty
+    )
     points_counter(direction).inc(points.shape[0])
     headers = batch_headers(entry, res)
     if media == codecs.OCTET:
-        return Response(
-            np.ascontiguousarray(res.points, dtype="<f8").tobytes(),
-            media_type=codecs.OCTET,
-            headers=headers,
-        )
+        return Response(binary_rows(res).tobytes(), media_type=codecs.OCTET, headers=headers)
     if media == codecs.NPY:
-        return Response(codecs.npy_bytes(res.points), media_type=codecs.NPY, headers=headers)
+        return Response(codecs.npy_bytes(binary_rows(res)), media_type=codecs.NPY, headers=headers)
     out: dict[str, Any] = {
         "points": res.points,
         "device": entry.device_id,
@@ -196,6 +237,8 @@ async def transform(request: Request, device_id: str, direction: str) -> Respons
     }
     if res.not_converged.any():
         out["not_converged"] = np.flatnonzero(res.not_converged)
+    if res.uncertainty is not None:
+        out["uncertainty"] = res.uncertainty
     return Response(orjson.dumps(out, option=JSON_OPTIONS), media_type=codecs.JSON, headers=headers)
 
 
@@ -218,6 +261,10 @@ def _openapi(direction: str) -> dict[str, Any]:
         "accepted": True,
         "out_of_domain": [],
     }
+    # Forward uncertainties are mm, inverse ones device units (like the points).
+    sigma = [0.00062, 0.00071] if direction == "forward" else [0.61, 0.70]
+    single_sigma = {**single_out, "uncertainty": sigma}
+    batch_sigma = {**batch_out, "uncertainty": [sigma, [s * 0.8 for s in sigma]]}
     params = [
         {
             "name": "version",
@@ -236,6 +283,20 @@ def _openapi(direction: str) -> dict[str, Any]:
             "in": "query",
             "schema": {"type": "string", "enum": ["flag", "nan", "error"]},
             "description": "Out-of-domain policy (default: the calibration's profile).",
+        },
+        {
+            "name": "uncertainty",
+            "in": "query",
+            "schema": {"type": "boolean", "default": False},
+            "description": (
+                "Also answer the standard uncertainty (GUM, 1σ) of every output coordinate: "
+                f"{'mm' if direction == 'forward' else 'device units'}, like the points. One "
+                f'point: "uncertainty": [s_{x}, s_{y}]; JSON batch: "uncertainty": '
+                f"[[s_{x}, s_{y}], ...]; application/octet-stream and application/x-npy: "
+                f"N × 4 columns {x}, {y}, s_{x}, s_{y} with the header X-Uncertainty: "
+                "included. A calibration fitted before uncertainty maps existed answers 409."
+            ),
+            "examples": {"with uncertainty": {"value": True}},
         },
     ]
     if direction == "inverse":
@@ -289,12 +350,15 @@ def _openapi(direction: str) -> dict[str, Any]:
                 "description": "Transformed points; headers X-Calibration-Version, "
                 "X-Calibration-Accepted (false: the calibration failed its profile's "
                 "acceptance thresholds, served because version= asked for it or an admin "
-                "forced it), X-Out-Of-Domain-Count on batches.",
+                "forced it), X-Out-Of-Domain-Count on batches, X-Uncertainty: included when "
+                "uncertainty=true (binary and .npy bodies then have 4 columns).",
                 "content": {
                     "application/json": {
                         "examples": {
                             "one point": {"value": single_out},
                             "batch": {"value": batch_out},
+                            "one point, uncertainty=true": {"value": single_sigma},
+                            "batch, uncertainty=true": {"value": batch_sigma},
                         }
                     },
                     codecs.OCTET: binary,
@@ -344,7 +408,8 @@ routes = [
 HOT_PATH_NOTE = (
     'Bodies: one point as JSON, a JSON batch {"points": [[a, b], ...]}, or N×2 '
     "little-endian float64 (application/octet-stream) or .npy (application/x-npy); binary "
-    "answers carry X-Calibration-Version and X-Out-Of-Domain-Count."
+    "answers carry X-Calibration-Version and X-Out-Of-Domain-Count. uncertainty=true adds "
+    "the standard uncertainty of every point (binary: N×4 with X-Uncertainty: included)."
 )
 
 
@@ -354,7 +419,7 @@ def openapi_paths() -> dict[str, Any]:
     for direction, endpoint in ENDPOINTS.items():
         doc = (endpoint.__doc__ or "").strip()
         spec = _openapi(direction)
-        errors = {str(k): v for k, v in problems(400, 401, 403, 404, 413, 415, 422).items()}
+        errors = {str(k): v for k, v in problems(400, 401, 403, 404, 409, 413, 415, 422).items()}
         operation = {
             "tags": ["transforms"],
             "summary": doc.rstrip("."),

@@ -82,6 +82,45 @@ def parse_inverse_mode(value: str | None) -> bool | None:
     return value == "exact"
 
 
+#: Spellings of a boolean query parameter, as FastAPI reads the other endpoints' booleans.
+TRUE_WORDS = frozenset(("true", "1", "yes", "on"))
+FALSE_WORDS = frozenset(("false", "0", "no", "off"))
+
+
+def parse_uncertainty(value: str | None) -> bool:
+    """``uncertainty=true|false`` (absent: false)."""
+    if value is None:
+        return False
+    word = value.strip().lower()
+    if word in TRUE_WORDS:
+        return True
+    if word in FALSE_WORDS:
+        return False
+    shown = value if len(value) <= 40 else f"{value[:40]}…"
+    raise query_error(
+        "uncertainty", f"query parameter uncertainty must be 'true' or 'false', got {shown!r}"
+    )
+
+
+def check_uncertainty_maps(entry: LoadedCalibration) -> None:
+    """409 when ``uncertainty=true`` asks a calibration made before the maps existed."""
+    if entry.model.uncertainty is not None:
+        return
+    message = (
+        f"calibration version {entry.version} of device {entry.device_id!r} has no "
+        "uncertainty maps: it was fitted before they existed (its model document has no "
+        '"uncertainty"); fit its plate again for a calibration with them, or leave out '
+        "uncertainty=true"
+    )
+    raise AppError(
+        409,
+        message,
+        errors=[
+            {"field": "query.uncertainty", "message": "this calibration has no uncertainty maps"}
+        ],
+    )
+
+
 def _pick(session: Session, device_id: str, selector: Selector) -> Calibration:
     if selector.impossible is not None:
         devices.get_device(session, device_id)
