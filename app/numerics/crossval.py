@@ -119,8 +119,13 @@ def _held_out(Q: FloatArray, ew: FloatArray, folds: NDArray[np.int64]) -> FloatA
         idx = np.flatnonzero(folds == f)
         QF = Q[idx]
         A = np.eye(idx.size) - QF @ QF.T
-        if np.linalg.cond(A) < 1e12:
-            out[idx] = scipy.linalg.solve(A, ew[idx], assume_a="sym")
+        try:
+            factor = scipy.linalg.cho_factor(A)
+        except np.linalg.LinAlgError:
+            continue
+        # A pivot near 0: a node the others cannot predict (left NaN).
+        if np.min(np.abs(np.diag(factor[0]))) ** 2 > 1e-12:
+            out[idx] = scipy.linalg.cho_solve(factor, ew[idx])
     return out
 
 
@@ -147,8 +152,9 @@ def _radial(data: NodeData, params: FitParams) -> CrossValidation:
     n = U.shape[0]
     folds = fold_ids(n)
     out = []
-    for inputs, outputs in ((U, X), (X, U)):
-        fit = fit_radial_map(inputs, outputs, w, params.radial_terms, params.tangential)
+    for inputs, outputs, what in ((U, X, "radial forward"), (X, U, "radial inverse")):
+        # the same fit as fit_model's (memoised)
+        fit = fit_radial_map(inputs, outputs, w, params.radial_terms, params.tangential, what=what)
         # Rows: the x residuals of every node, then the y residuals; a node's fold
         # holds both of its rows.
         held = (

@@ -29,7 +29,7 @@ from .params import FitParams
 from .plate import Measurement
 from .report import UM_PER_MM, figures
 
-SPEED_POINTS = 100_000
+SPEED_POINTS = 50_000
 MAX_CANDIDATES = 64
 CANDIDATE_KEYS = (
     "method",
@@ -132,7 +132,7 @@ def _speed(model: Any, U: np.ndarray) -> float:
     pts = U[rng.integers(0, U.shape[0], SPEED_POINTS)] + rng.normal(0, 1e-3, (SPEED_POINTS, 2))
     model.forward(pts[:1000])  # warm caches
     best = np.inf
-    for _ in range(3):
+    for _ in range(2):
         t0 = time.perf_counter()
         model.forward(pts)
         best = min(best, time.perf_counter() - t0)

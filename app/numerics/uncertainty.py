@@ -221,9 +221,9 @@ def _poly_leverage(inputs: FloatArray, w: FloatArray, degree: int) -> FloatArray
 
 
 def _radial_leverage(
-    inputs: FloatArray, outputs: FloatArray, w: FloatArray, p: FitParams
+    inputs: FloatArray, outputs: FloatArray, w: FloatArray, p: FitParams, what: str
 ) -> FloatArray:
-    fit = fit_radial_map(inputs, outputs, w, p.radial_terms, p.tangential)
+    fit = fit_radial_map(inputs, outputs, w, p.radial_terms, p.tangential, what=what)
     q, _ = np.linalg.qr(fit.jacobian)
     h: FloatArray = np.sum(q**2, axis=1)
     n = inputs.shape[0]
@@ -249,7 +249,10 @@ def _leverages(
         if params.method == "poly":
             return _poly_leverage(U, w, params.degree), _poly_leverage(X, w, params.degree)
         if params.method == "radial":
-            return _radial_leverage(U, X, w, params), _radial_leverage(X, U, w, params)
+            return (
+                _radial_leverage(U, X, w, params, "radial forward"),
+                _radial_leverage(X, U, w, params, "radial inverse"),
+            )
     except CalibrationError:
         pass
     n = U.shape[0]

@@ -23,7 +23,10 @@ solution, ``σ² (JᵀWJ)⁻¹`` with σ² the weighted residual variance.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -297,6 +300,11 @@ class _Problem:
         return theta
 
 
+_memo: OrderedDict[bytes, RadialFit | EstimationError] = OrderedDict()
+_memo_lock = threading.Lock()
+MEMO_SIZE = 16
+
+
 def fit_radial_map(
     inputs: FloatArray,
     outputs: FloatArray,
@@ -307,6 +315,40 @@ def fit_radial_map(
     what: str = "radial",
 ) -> RadialFit:
     """Weighted least-squares Brown–Conrady fit of ``outputs ≈ R(inputs)``.
+
+    Memoised on the data (a fit, its report and its cross-validation ask for the same
+    fit; the result is immutable): the last :data:`MEMO_SIZE` fits and refusals.
+    """
+    h = hashlib.blake2b(digest_size=16)
+    for arr in (inputs, outputs, weights):
+        h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+    h.update(f"{terms}|{tangential}|{what}".encode())
+    key = h.digest()
+    with _memo_lock:
+        hit = _memo.get(key)
+    if hit is None:
+        try:
+            hit = _fit_radial_map(inputs, outputs, weights, terms, tangential, what)
+        except EstimationError as exc:
+            hit = exc
+        with _memo_lock:
+            _memo[key] = hit
+            while len(_memo) > MEMO_SIZE:
+                _memo.popitem(last=False)
+    if isinstance(hit, EstimationError):
+        raise hit
+    return hit
+
+
+def _fit_radial_map(
+    inputs: FloatArray,
+    outputs: FloatArray,
+    weights: FloatArray,
+    terms: int,
+    tangential: bool,
+    what: str,
+) -> RadialFit:
+    """:func:`fit_radial_map` without the memo.
 
     Raises
     ------

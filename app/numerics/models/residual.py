@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -327,19 +328,21 @@ class GridSmoother:
         coeffs = self.Vy.T @ y @ self.Vx
         n = int(valid.sum())
         share = n / valid.size
-        best = (np.inf, np.inf, 0.0)
-        for lam in GCV_LAMBDAS:
-            g = self._gain(float(lam))
-            if valid.all():
-                rss = float(np.sum(((1.0 - g) * coeffs) ** 2))
-            else:
-                fitted = self.Vy @ (g * coeffs) @ self.Vx.T
-                rss = float(np.sum((y - fitted)[valid] ** 2))
-            edf = float(g.sum()) * share
-            # An interpolating λ (edf → n) has GCV → 0/0: never a choice.
-            score = n * rss / (n - edf) ** 2 if n - edf >= 1.0 else np.inf
-            if score < best[1]:
-                best = (float(lam), score, edf)
+        gains = 1.0 / (1.0 + GCV_LAMBDAS[:, None, None] * self.penalty[None])  # (L, r, c)
+        if valid.all():
+            rss = np.sum(((1.0 - gains) * coeffs) ** 2, axis=(1, 2))
+        else:
+            fitted = self.Vy @ (gains * coeffs) @ self.Vx.T  # every λ at once
+            rss = np.sum(np.where(valid, y - fitted, 0.0) ** 2, axis=(1, 2))
+        edf = gains.sum(axis=(1, 2)) * share
+        # An interpolating λ (edf → n) has GCV → 0/0: never a choice.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scores = np.where(n - edf >= 1.0, n * rss / (n - edf) ** 2, np.inf)
+        k = int(np.argmin(scores))
+        best = (float(GCV_LAMBDAS[k]), float(scores[k]), float(edf[k]))
+        if not np.isfinite(best[1]):  # too few nodes for any λ to leave a residual
+            lam = float(GCV_LAMBDAS[-1])
+            best = (lam, np.inf, float(self._gain(lam).sum()) * share)
         return best
 
     def smooth(self, y: FloatArray, valid: BoolArray) -> tuple[FloatArray, dict[str, float]]:
@@ -349,15 +352,28 @@ class GridSmoother:
         return self._solve(y, valid, lam), {"lambda": lam, "gcv": score, "edf": edf}
 
 
+@lru_cache(maxsize=32)
+def _laplacian(rows: int, cols: int) -> scipy.sparse.csr_matrix:
+    """The membrane's graph Laplacian of a rows × cols lattice (cached per shape)."""
+    m = _membrane(cols, rows)
+    return (m.T @ m).tocsr()
+
+
 def harmonic_fill(y: FloatArray, valid: BoolArray) -> FloatArray:
     """(rows, cols) values with the missing nodes given the membrane's harmonic values."""
     rows, cols = y.shape
     flat = np.where(valid, y, 0.0).ravel()
     out, known = np.flatnonzero(~valid.ravel()), np.flatnonzero(valid.ravel())
-    lap = (_membrane(cols, rows).T @ _membrane(cols, rows)).tocsr()
+    lap = _laplacian(rows, cols)
     rhs = -(lap[out][:, known] @ flat[known])
     flat[out] = scipy.sparse.linalg.spsolve(lap[out][:, out].tocsc(), rhs)
     return flat.reshape(rows, cols)
+
+
+@lru_cache(maxsize=32)
+def grid_smoother(rows: int, cols: int) -> GridSmoother:
+    """The smoother of a lattice shape (its eigenbases), made once per shape."""
+    return GridSmoother(rows, cols)
 
 
 def spline_table(lattice: Lattice, valid: BoolArray, residuals: FloatArray) -> PatchTable:
@@ -367,7 +383,7 @@ def spline_table(lattice: Lattice, valid: BoolArray, residuals: FloatArray) -> P
     ``residuals`` (rows, cols, 2), NaN at missing nodes.
     """
     rows, cols = lattice.rows, lattice.cols
-    smoother = GridSmoother(rows, cols)
+    smoother = grid_smoother(rows, cols)
     smoothed = np.empty((rows, cols, 2))
     info = {}
     for o, name in enumerate(("x", "y")):
