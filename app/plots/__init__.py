@@ -10,7 +10,11 @@ input (no date, fixed ids), which lets the service cache and ETag it.
     ``distortion`` (magnified vector map of the non-linear distortion),
     ``surface`` (heat map of |distortion|), ``residuals`` (magnified forward
     residual vectors, R_max and stability-flagged nodes marked), ``histogram``
-    (R, R per quadrant, signed R_x and R_y).
+    (R, R per quadrant, signed R_x and R_y), ``uncertainty`` (heat map of the
+    forward standard uncertainty √(u_x² + u_y²) over the plate, from
+    ``report.uncertainty.forward.values``; a report without it, from a
+    calibration fitted before the maps existed, gets a figure saying so).
+    Misplaced crosses (``report.outliers``) are a dark-red X in every map.
 ``render_timeline(points, fmt="svg")``
     A device's history: s_R and drift RMS over time.
 ``render_drift(drift, plate, fmt="svg")``
@@ -59,6 +63,7 @@ _BUILDERS: dict[str, Callable[[Mapping[str, Any]], Figure]] = {
     "surface": maps.surface,
     "residuals": maps.residuals,
     "histogram": histograms.histogram,
+    "uncertainty": maps.uncertainty,
 }
 PLOT_KINDS: tuple[str, ...] = tuple(_BUILDERS)
 

@@ -36,6 +36,8 @@ FILLED = "#e69f00"
 MISSING = "0.55"
 HIGHLIGHT = "#d55e00"
 FLAGGED = "#cc79a7"
+#: Misplaced crosses (``report.outliers``): a filled X, dark red, in every map.
+OUTLIER = "#a50026"
 LATTICE = "0.82"
 
 #: Nice mantissas for magnifications: consecutive values differ by at most 4/3,

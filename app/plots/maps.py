@@ -1,4 +1,5 @@
-"""Plate maps: distortion and residual vector maps, distortion heat map, drift field.
+"""Plate maps: distortion and residual vector maps, distortion and uncertainty heat maps,
+drift field.
 
 All maps share one frame: ideal node positions in mm on the plate (x to the
 right, y up, row i grows with y), equal aspect, the node lattice in light grey.
@@ -27,6 +28,7 @@ from ._base import (
     LATTICE,
     MEASURED,
     MISSING,
+    OUTLIER,
     BoolArray,
     FloatArray,
     Geometry,
@@ -231,6 +233,46 @@ def _node_status(report: Mapping[str, Any], geom: Geometry) -> tuple[BoolArray, 
     return valid, filled & ~valid
 
 
+def _outliers(report: Mapping[str, Any], geom: Geometry) -> BoolArray:
+    """Nodes listed in ``report.outliers`` (misplaced crosses), as a plate mask."""
+    out = np.zeros(geom.shape, bool)
+    listed = report.get("outliers")
+    if listed is None:
+        return out
+    if not isinstance(listed, list):
+        raise ValueError(f"report.outliers must be a list, got {type(listed).__name__}")
+    for k, item in enumerate(listed):
+        if not isinstance(item, Mapping):
+            raise ValueError(f"report.outliers[{k}] must be an object with row and col")
+        rc = node_index([item.get("row"), item.get("col")], geom, f"report.outliers[{k}]")
+        if rc is not None:
+            out[rc] = True
+    return out
+
+
+def _outlier_label(report: Mapping[str, Any], count: int) -> str:
+    mode = (report.get("outlier_test") or {}).get("mode")
+    how = {"reject": ", left out", "flag": ", kept"}.get(str(mode), "")
+    return f"misplaced cross ({count}{how})"
+
+
+def _outlier_markers(
+    ax: Axes, geom: Geometry, report: Mapping[str, Any], where: BoolArray
+) -> Line2D | None:
+    """A filled dark-red X on each misplaced cross, drawn above everything but rings."""
+    return _node_markers(
+        ax,
+        geom,
+        where,
+        marker="X",
+        ms=9,
+        mfc=OUTLIER,
+        mec="white",
+        mew=0.8,
+        label=_outlier_label(report, int(where.sum())),
+    )
+
+
 def _largest(vx: FloatArray, vy: FloatArray) -> tuple[float, tuple[int, int] | None]:
     length = np.hypot(vx, vy)
     if not np.isfinite(length).any():
@@ -249,6 +291,8 @@ def distortion(report: Mapping[str, Any]) -> Figure:
     dx = grid(section(dist, "x", "report.distortion"), geom.shape, "report.distortion.x")
     dy = grid(section(dist, "y", "report.distortion"), geom.shape, "report.distortion.y")
     _, filled = _node_status(report, geom)
+    outliers = _outliers(report, geom)
+    filled &= ~outliers
     has_value = np.isfinite(dx) & np.isfinite(dy)
 
     mag = magnification(dx, dy, geom.step * geom.stride)
@@ -290,13 +334,16 @@ def distortion(report: Mapping[str, Any]) -> Figure:
     marker = _node_markers(
         ax,
         geom,
-        ~has_value,
+        ~has_value & ~outliers,
         marker="x",
         ms=6,
         color=MISSING,
         mew=1.3,
         label="no value",
     )
+    if marker is not None:
+        handles.append(marker)
+    marker = _outlier_markers(ax, geom, report, outliers)
     if marker is not None:
         handles.append(marker)
     handles.append(Line2D([], [], color=MEASURED, lw=0.8, alpha=0.5, label="distorted lattice"))
@@ -427,6 +474,156 @@ def _contour_levels(vmax: float) -> FloatArray:
     return levels[(levels > 0) & (levels < vmax)]
 
 
+# --------------------------------------------------------------------------- uncertainty
+
+
+def _uncertainty_values(report: Mapping[str, Any], geom: Geometry) -> FloatArray | None:
+    """(rows, cols) forward standard uncertainty √(u_x² + u_y²) in µm, or None when the
+    report has no uncertainty maps (a calibration fitted before they existed)."""
+    unc = report.get("uncertainty")
+    if unc is None:
+        return None
+    where = "report.uncertainty.forward.values"
+    forward = section(unc, "forward", "report.uncertainty")
+    values = section(forward, "values", "report.uncertainty.forward")
+    try:
+        arr = np.array(
+            [[[np.nan if v is None else v for v in node] for node in row] for row in values],
+            dtype=float,
+        )
+    except (TypeError, ValueError) as exc:
+        raise ValueError(
+            f"{where} must be a {geom.rows}×{geom.cols}×2 table of numbers or null"
+        ) from exc
+    if arr.shape != (*geom.shape, 2):
+        raise ValueError(
+            f"{where} has shape {'×'.join(map(str, arr.shape))}, "
+            f"the plate is {geom.rows}×{geom.cols} (×2 coordinates)"
+        )
+    # The maps are in mm (forward), drawn in µm like every other plate map.
+    scale = 1000.0 if forward.get("unit", "mm") == "mm" else 1.0
+    return np.asarray(np.hypot(arr[..., 0], arr[..., 1]) * scale, dtype=np.float64)
+
+
+def _pair(value: Any) -> str:
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        return ""
+    a, b = (float_or_none(v) for v in value)
+    if a is None or b is None:
+        return ""
+    return f"{a:.2f}, {b:.2f} µm"
+
+
+def uncertainty(report: Mapping[str, Any]) -> Figure:
+    """Heat map of the forward standard uncertainty over the plate, misplaced crosses marked."""
+    geom = geometry(section(report, "plate", "report"))
+    values = _uncertainty_values(report, geom)
+    outliers = _outliers(report, geom)
+    xe = np.append(geom.x - geom.step_x / 2, geom.x[-1] + geom.step_x / 2)
+    ye = np.append(geom.y - geom.step_y / 2, geom.y[-1] + geom.step_y / 2)
+    xlim = (xe[0] - geom.step_x * 0.3, xe[-1] + geom.step_x * 0.3)
+    ylim = (ye[0] - geom.step_y * 0.3, ye[-1] + geom.step_y * 0.3)
+    fig = new_figure(*_figsize(xlim, ylim))
+    ax = fig.add_subplot()
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x on the plate (mm)")
+    ax.set_ylabel("y on the plate (mm)")
+    ax.tick_params(labelsize=9)
+    title = "Standard uncertainty of a transformed point (forward)"
+    if values is None:
+        _frame(ax, geom)
+        ax.text(
+            0.5,
+            0.5,
+            "No uncertainty maps: this calibration\nwas fitted before they existed.",
+            transform=ax.transAxes,
+            ha="center",
+            va="center",
+            fontsize=11,
+            color="0.3",
+            bbox={"boxstyle": "round,pad=0.5", "fc": "white", "ec": "0.7"},
+        )
+        _titles(fig, ax, title, [method_label(report), "fit the plate again to get them"])
+        return fig
+
+    magnitude = np.ma.masked_invalid(values)
+    largest = float(magnitude.max()) if magnitude.count() else 0.0
+    at: tuple[int, int] | None = None
+    if magnitude.count():
+        row, col = divmod(int(np.ma.argmax(magnitude)), geom.cols)
+        at = (row, col)
+    lowest = float(magnitude.min()) if magnitude.count() else 0.0
+    # The colours span the plate's own range: the model-error floor is the same
+    # everywhere, and a scale from zero would paint the whole plate one colour.
+    spread = largest - lowest > 1e-3 * largest
+    vmin, vmax = (lowest, largest) if spread else (0.0, largest if largest > 0 else 1.0)
+    ax.set_facecolor("0.93")
+    mesh = ax.pcolormesh(
+        xe, ye, magnitude, cmap="viridis", norm=Normalize(vmin, vmax), shading="flat", zorder=1
+    )
+    contoured = min(geom.shape) >= 5 and magnitude.count() >= 25 and spread
+    if contoured:
+        levels = np.asarray(
+            MaxNLocator(nbins=6, steps=[1, 2, 2.5, 5, 10]).tick_values(vmin, vmax),
+            dtype=np.float64,
+        )
+        levels = levels[(levels > vmin) & (levels < vmax)]
+        if levels.size:
+            X, Y = geom.mesh()
+            cs = ax.contour(
+                X, Y, magnitude, levels=levels, colors="white", linewidths=0.7, zorder=2
+            )
+            ax.clabel(cs, fmt="%g", fontsize=7.5, inline=True, inline_spacing=3)
+        else:
+            contoured = False
+
+    handles: list[Any] = []
+    marker = _outlier_markers(ax, geom, report, outliers)
+    if marker is not None:
+        handles.append(marker)
+    if magnitude.mask.any():
+        handles.append(Patch(fc="0.93", ec="0.7", label="no value"))
+    if at is not None:
+        (peak,) = ax.plot(
+            [geom.x[at[1]]],
+            [geom.y[at[0]]],
+            ls="none",
+            marker="+",
+            ms=10,
+            mew=1.6,
+            color=HIGHLIGHT,
+            zorder=4,
+            label=f"max {fmt_um(largest)}",
+        )
+        handles.append(peak)
+    cbar = fig.colorbar(mesh, ax=ax, shrink=0.85, pad=0.02)
+    cbar.set_label("√(u_x² + u_y²) (µm, 1σ)", fontsize=10)
+    cbar.ax.tick_params(labelsize=9)
+    if handles:
+        fig.legend(
+            handles=handles,
+            loc="outside lower center",
+            ncols=len(handles),
+            fontsize=8.5,
+            frameon=False,
+        )
+
+    forward = (report.get("uncertainty") or {}).get("forward") or {}
+    parts = [method_label(report)]
+    noise, model_error = _pair(forward.get("noise")), _pair(forward.get("model_error"))
+    if noise:
+        parts.append(f"noise through the fit from σ = {noise}")
+    if model_error:
+        parts.append(f"model error {model_error}")
+    if at is not None:
+        parts.append(f"max {fmt_um(largest)} at row {at[0]}, col {at[1]}")
+    parts.append("contours in µm" if contoured else "")
+    _titles(fig, ax, title, parts)
+    return fig
+
+
 # --------------------------------------------------------------------------- residuals
 
 
@@ -443,6 +640,7 @@ def residuals(report: Mapping[str, Any]) -> Figure:
     figures = fwd.get("figures") or {}
     has_value = np.isfinite(rx) & np.isfinite(ry)
     _, filled = _node_status(report, geom)
+    outliers = _outliers(report, geom)
 
     mag = magnification(rx, ry, geom.step * geom.stride)
     largest, at = _largest(rx, ry)
@@ -460,7 +658,7 @@ def residuals(report: Mapping[str, Any]) -> Figure:
     marker = _node_markers(
         ax,
         geom,
-        ~has_value & ~filled,
+        ~has_value & ~filled & ~outliers,
         marker="x",
         ms=6,
         color=MISSING,
@@ -472,7 +670,7 @@ def residuals(report: Mapping[str, Any]) -> Figure:
     marker = _node_markers(
         ax,
         geom,
-        filled & ~has_value,
+        filled & ~has_value & ~outliers,
         marker="o",
         ms=6,
         mfc="white",
@@ -480,6 +678,9 @@ def residuals(report: Mapping[str, Any]) -> Figure:
         mew=1.5,
         label="filled node (no residual)",
     )
+    if marker is not None:
+        handles.append(marker)
+    marker = _outlier_markers(ax, geom, report, outliers)
     if marker is not None:
         handles.append(marker)
 

@@ -21,6 +21,8 @@ MISSING = [(0, 0), (14, 14)]
 FILLED = [(6, 9), (11, 3)]
 FLAGGED = [[3, 4], [10, 12]]
 OUTLIER = (3, 11)
+#: Misplaced crosses found by the outlier test (``report.outliers``), left out of the fit.
+MISPLACED = [(2, 6), (12, 9)]
 
 
 def nested(a: np.ndarray) -> list[list[Any]]:
@@ -84,6 +86,8 @@ def make_report(
     seed: int = 0,
     quadrants: bool = True,
     stability: bool = True,
+    misplaced: str | None = "flag",
+    uncertainty: bool = True,
 ) -> dict[str, Any]:
     """A poly-5 calibration of a device with barrel distortion (≈ 30 µm in the corners).
 
@@ -115,18 +119,50 @@ def make_report(
     ry = rng.normal(0.0, 1.2, (rows, cols))
     rx[OUTLIER], ry[OUTLIER] = 4.5, -3.5
     rx[~valid] = ry[~valid] = np.nan
+    outlier = np.zeros((rows, cols), bool)
+    for node in MISPLACED if misplaced else []:
+        outlier[node] = True
+        if misplaced == "reject":  # left out of the fit and filled: no residual
+            rx[node] = ry[node] = np.nan
+    rejected = outlier if misplaced == "reject" else np.zeros_like(outlier)
 
     report: dict[str, Any] = {
         "plate": {"rows": rows, "cols": cols, "step_x": step, "step_y": step},
         "method": "poly",
         "params": {"method": "poly", "degree": 5, "basis": "orthogonal"},
-        "nodes": {"valid": valid.tolist(), "filled": filled.tolist()},
+        "nodes": {
+            "valid": (valid & ~rejected).tolist(),
+            "filled": (filled | rejected).tolist(),
+            "outlier": outlier.tolist(),
+        },
         "forward": side(rx, ry, "um"),
         "inverse": side(rx / 5.0, ry / 5.0, "device"),
         "distortion": {"unit": "um", "x": nested(dx), "y": nested(dy), "reference": "affine"},
     }
     if not quadrants:
         report["forward"]["histograms"]["R_quadrants"] = None
+    if misplaced:
+        report["outliers"] = [
+            {"row": i, "col": j, "residual_um": [31.0, -26.5], "score": 14.2 - k}
+            for k, (i, j) in enumerate(MISPLACED)
+        ]
+        report["outlier_test"] = {"mode": misplaced, "false_alarm_rate": 0.01}
+    if uncertainty:
+        # Noise through the fit grows towards the edges; a constant model-error floor.
+        h = 0.05 + 0.4 * ((X / X.max()) ** 4 + (Y / Y.max()) ** 4)
+        u = np.sqrt(0.8e-3**2 * h + 0.3e-3**2)  # mm
+        values = np.stack([u, 1.1 * u], axis=-1)
+        report["uncertainty"] = {
+            "forward": {
+                "values": values.tolist(),
+                "unit": "mm",
+                "noise": [0.8, 0.8],
+                "model_error": [0.3, 0.33],
+                "largest": float(np.hypot(values[..., 0], values[..., 1]).max() * 1000),
+            },
+            "inverse": {"values": (values * 1000).tolist(), "unit": "device"},
+            "noise_source": "repetitions",
+        }
     if stability:
         report["stability"] = {"flagged_nodes": FLAGGED, "verdict": "stable during measurement"}
     return report

@@ -44,6 +44,7 @@ SIZES = {
     "surface": (7.0, 6.4),
     "residuals": (7.0, 6.4),
     "histogram": (8.0, 6.6),
+    "uncertainty": (7.0, 6.4),
     "timeline": (7.5, 5.6),
     "drift": (7.0, 6.4),
 }
@@ -64,6 +65,7 @@ def build(name: str, report, drift, points) -> Figure:
         "surface": lambda: maps.surface(report),
         "residuals": lambda: maps.residuals(report),
         "histogram": lambda: histograms.histogram(report),
+        "uncertainty": lambda: maps.uncertainty(report),
         "timeline": lambda: timeline.timeline(points),
         "drift": lambda: maps.drift(drift, report["plate"]),
     }
@@ -144,7 +146,8 @@ def test_unknown_kind_is_a_value_error_naming_the_kinds(report):
     with pytest.raises(ValueError) as err:
         render_plot("pie", report)
     assert str(err.value) == (
-        "unknown plot kind 'pie'; known kinds: distortion, surface, residuals, histogram"
+        "unknown plot kind 'pie'; known kinds: distortion, surface, residuals, histogram, "
+        "uncertainty"
     )
 
 
@@ -163,7 +166,7 @@ def test_unknown_format_is_a_value_error_naming_the_formats(report, drift, point
 
 
 def test_plot_kinds():
-    assert PLOT_KINDS == ("distortion", "surface", "residuals", "histogram")
+    assert PLOT_KINDS == ("distortion", "surface", "residuals", "histogram", "uncertainty")
 
 
 @pytest.mark.parametrize(
