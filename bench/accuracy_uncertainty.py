@@ -1,0 +1,141 @@
+"""Is the stated uncertainty honest, and does the misplaced-cross test hold its rate? (issue 8)
+
+1. Calibration of the uncertainty: for simulated devices (film scanner, measuring table,
+   camera lenses) on several plates and repetition counts, fit with the method named, then
+   transform noise-free readings of 20 000 random plate points, forward and inverse, and
+   print the RMS of error / stated uncertainty (1 is honest; the target is 0.6–1.6) and the
+   share of points within 2.5 σ (target ≥ 80 %).
+2. False alarms: clean plates (no misplaced cross), the share with at least one node listed
+   (the test's designed plate-level rate is 1 %).
+3. Detection: plates with three crosses 40 µm off, the share where exactly those are listed.
+
+    .venv/bin/python bench/accuracy_uncertainty.py            # about two minutes
+    .venv/bin/python bench/accuracy_uncertainty.py --plates 1000
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from app.numerics.fit import fit
+from app.numerics.params import FitParams
+from app.numerics.plate import Plate
+from app.numerics.simulate import SimulatedDevice, camera_plate, simulate_plate
+from app.numerics.uncertainty import ALPHA
+
+CASES = [
+    ("film scanner", Plate(13, 20, 10.0, 10.0), 5, {"method": "poly", "degree": 5}),
+    ("film scanner", Plate(13, 20, 10.0, 10.0), 1, {"method": "poly", "degree": 5}),
+    ("film scanner", Plate(13, 20, 10.0, 10.0), 5, {"method": "auto"}),
+    ("measuring table", Plate(9, 11, 15.0, 15.0), 3, {"method": "poly", "degree": 1}),
+    ("measuring table", Plate(9, 11, 15.0, 15.0), 3, {"method": "poly", "degree": 2}),
+    ("measuring table", Plate(9, 11, 15.0, 15.0), 1, {"method": "poly", "degree": 1}),
+    ("lens brown-barrel", camera_plate(5, 7), 1, {"method": "auto"}),
+    ("lens brown-barrel", camera_plate(5, 7), 5, {"method": "radial"}),
+    ("lens brown-wide", camera_plate(9, 13), 1, {"method": "radial"}),
+    ("lens brown-wide", camera_plate(9, 13), 5, {"method": "auto"}),
+    ("lens ptlens-moustache", camera_plate(25, 37), 1, {"method": "auto"}),
+    ("lens poly3-barrel", camera_plate(13, 19), 3, {"method": "combined",
+                                                     "combined_base": "radial",
+                                                     "residual_interpolant": "spline"}),
+]  # fmt: skip
+
+
+def device(name: str, plate: Plate) -> SimulatedDevice:
+    if name.startswith("lens"):
+        return SimulatedDevice.camera_lens(name.split()[1], plate)
+    if name == "measuring table":
+        return SimulatedDevice.measuring_table(plate)
+    return SimulatedDevice.film_scanner(plate)
+
+
+def calibration_rows(seeds: int) -> list[str]:
+    rows = []
+    for name, plate, reps, params in CASES:
+        dev = device(name, plate)
+        ratios: dict[str, list[float]] = {"forward": [], "inverse": []}
+        within: dict[str, list[float]] = {"forward": [], "inverse": []}
+        method = ""
+        for seed in range(seeds):
+            sim = simulate_plate(plate, dev, repetitions=reps, noise_um=1.0, seed=seed)
+            result = fit(sim.measurement, FitParams(**params))
+            method = result.params.method
+            rng = np.random.default_rng(1000 + seed)
+            x0, x1, y0, y1 = plate.extent
+            xy = rng.uniform([x0, y0], [x1, y1], (20_000, 2))
+            uv = dev.distort(xy)
+            for d, res, truth in (
+                ("forward", result.model.forward(uv, uncertainty=True), xy),
+                ("inverse", result.model.inverse(xy, uncertainty=True), uv),
+            ):
+                z = (res.points - truth) / res.uncertainty
+                z = z[np.isfinite(z).all(axis=1)]
+                ratios[d].append(float(np.sqrt(np.mean(z**2))))
+                within[d].append(float(np.mean(np.all(np.abs(z) <= 2.5, axis=1))))
+        cells = []
+        for d in ("forward", "inverse"):
+            r, w = float(np.mean(ratios[d])), float(np.min(within[d]))
+            lo, hi = min(ratios[d]), max(ratios[d])
+            verdict = "ok" if lo >= 0.6 and hi <= 1.6 and w >= 0.8 else "FAIL"
+            cells.append(f"{r:5.2f} [{lo:.2f}–{hi:.2f}] {w:6.1%} {verdict}")
+        label = f"{name} {plate.rows}×{plate.cols} ℓ={reps} {params['method']}"
+        rows.append(f"| {label:<42} | {method:<8} | {cells[0]:<28} | {cells[1]:<28} |")
+    return rows
+
+
+def outlier_rates(plates: int) -> tuple[float, float, float]:
+    plate = Plate(13, 20, 10.0, 10.0)
+    dev = SimulatedDevice.film_scanner(plate)
+    params = FitParams(method="poly", degree=5)
+    alarms = exact = 0
+    t0 = time.perf_counter()
+    for seed in range(plates):
+        clean = simulate_plate(plate, dev, repetitions=5, seed=10_000 + seed).measurement
+        alarms += bool(fit(clean, params).report["outliers"])
+    for seed in range(plates // 4 or 1):
+        sim = simulate_plate(
+            plate, dev, repetitions=5, seed=20_000 + seed, outliers=3, outlier_um=40.0
+        )
+        listed = sorted(
+            (o["row"], o["col"]) for o in fit(sim.measurement, params).report["outliers"]
+        )
+        exact += listed == sorted(map(tuple, sim.outlier_nodes.tolist()))
+    return alarms / plates, exact / (plates // 4 or 1), time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    ap.add_argument("--seeds", type=int, default=3, help="plates per calibration case")
+    ap.add_argument("--plates", type=int, default=200, help="clean plates for the false-alarm rate")
+    args = ap.parse_args()
+    now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    py = platform.python_version()
+    print(f"# bench/accuracy_uncertainty.py, {now}, {platform.machine()}, Python {py}")
+    print("# RMS of error/uncertainty: mean over seeds [min–max]; share within 2.5σ: worst seed")
+    print()
+    print(f"| {'case':<42} | {'method':<8} | {'forward':<28} | {'inverse':<28} |")
+    print(f"|{'-' * 44}|{'-' * 10}|{'-' * 30}|{'-' * 30}|")
+    for line in calibration_rows(args.seeds):
+        print(line)
+    false_alarm, detected, seconds = outlier_rates(args.plates)
+    print()
+    print(f"misplaced-cross test (designed plate-level false-alarm rate {ALPHA:.0%}), 13×20 film")
+    print(
+        f"scanner, ℓ = 5, 1 µm noise, poly 5: {args.plates} clean plates → {false_alarm:.1%} with a"
+    )
+    n_bad = args.plates // 4 or 1
+    print(f"false alarm; {n_bad} plates with 3 crosses 40 µm off → {detected:.1%} listed")
+    print(f"exactly ({seconds:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,205 @@
+"""The radial lens model, the smoothing-spline residual and cross-validation (issue 7)."""
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.interpolate import RectBivariateSpline
+
+from app.numerics.crossval import cross_validate, fold_ids
+from app.numerics.errors import EstimationError, ParameterError
+from app.numerics.lattice import NodeData
+from app.numerics.methods import fit_model
+from app.numerics.models import fit_radial_map
+from app.numerics.models.residual import GridSmoother, spline_table
+from app.numerics.params import FitParams
+from app.numerics.plate import Measurement, Plate
+from app.numerics.serialize import dump_model, load_model
+from app.numerics.simulate import SimulatedDevice, camera_plate, simulate_plate
+
+from .conftest import points_on_plate
+
+TRUE = {"center": (0.6, -0.4), "k": (-0.04, 0.006, -0.001), "p": (3e-4, -2e-4)}
+HALF = float(np.hypot(18.0, 12.0))
+
+
+def brown(xy: np.ndarray) -> np.ndarray:
+    """An independent Brown–Conrady camera: plate mm → pixels of 5 µm, rotated 0.01 rad."""
+    d = (xy - TRUE["center"]) / HALF
+    r2 = np.sum(d**2, axis=1)
+    k1, k2, k3 = TRUE["k"]
+    p1, p2 = TRUE["p"]
+    f = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+    gx = d[:, 0] * f + 2 * p1 * d[:, 0] * d[:, 1] + p2 * (r2 + 2 * d[:, 0] ** 2)
+    gy = d[:, 1] * f + p1 * (r2 + 2 * d[:, 1] ** 2) + 2 * p2 * d[:, 0] * d[:, 1]
+    g = np.stack([gx, gy], axis=1) * HALF + TRUE["center"]
+    c, s = np.cos(0.01), np.sin(0.01)
+    return g @ np.array([[c, -s], [s, c]]).T / 0.005 + [3000.0, 2000.0]
+
+
+def lens_data(rows: int, cols: int, noise_px: float = 0.0, seed: int = 0) -> NodeData:
+    plate = camera_plate(rows, cols)
+    ideal = plate.ideal_nodes()
+    uv = brown(ideal.reshape(-1, 2)).reshape(ideal.shape)
+    uv = uv + np.random.default_rng(seed).normal(0.0, noise_px, uv.shape)
+    return NodeData.of_measurement(Measurement(plate, uv[None]))
+
+
+def test_the_inverse_map_recovers_the_physical_model() -> None:
+    """Plate → device is exactly a Brown–Conrady map with an affine part: on noise-free
+    nodes the fitted inverse reproduces it between nodes and finds its centre."""
+    data = lens_data(9, 13)
+    U, X, w, _, _ = data.flat()
+    fit = fit_radial_map(X, U, w, 3, True, what="radial inverse")
+    xy = points_on_plate(camera_plate(9, 13), 5000, seed=1)
+    assert_allclose(fit.map(xy), brown(xy), atol=1e-6)  # pixels
+    assert_allclose(fit.map.center, TRUE["center"], atol=1e-6)
+    assert fit.diagnostics["rank"] == fit.diagnostics["n_params"] == 13
+    for name, value in zip(("k1", "k2", "k3", "p1", "p2"), (*TRUE["k"], *TRUE["p"]), strict=True):
+        assert fit.parameters[name]["value"] == pytest.approx(value, abs=1e-9)
+
+
+def test_forward_exact_inverse_round_trip_and_export() -> None:
+    data = lens_data(9, 13, noise_px=0.2)
+    model = fit_model(data, FitParams(method="radial"))
+    xy = points_on_plate(camera_plate(9, 13), 5000, seed=2)
+    u = model.inverse(xy, exact=True)
+    assert not u.not_converged.any()
+    assert_allclose(model.forward(u.points).points, xy, atol=1e-9)
+    # forward undistorts the physical camera to well below the 1 µm noise of the nodes
+    err = np.hypot(*(model.forward(brown(xy)).points - xy).T) * 1e3
+    assert np.sqrt(np.mean(err**2)) < 0.5 and err.max() < 2.0  # µm
+    again = load_model(dump_model(model))
+    assert np.array_equal(again.forward(brown(xy)).points, model.forward(brown(xy)).points)
+    # the scalar path rounds like the kernel
+    x, y, inside = model.forward_point(*brown(xy[:1])[0])
+    assert (x, y) == tuple(model.forward(brown(xy[:1])).points[0]) and inside
+
+
+def test_standard_errors_match_the_scatter_of_repeated_fits() -> None:
+    k1 = []
+    se = []
+    for seed in range(40):
+        U, X, w, _, _ = lens_data(9, 13, noise_px=0.4, seed=seed).flat()
+        fit = fit_radial_map(X, U, w, 3, True, what=f"radial mc {seed}")
+        k1.append(fit.parameters["k1"]["value"])
+        se.append(fit.parameters["k1"]["stderr"])
+    assert np.std(k1, ddof=1) == pytest.approx(np.mean(se), rel=0.35)
+
+
+def test_refusals_name_the_numbers() -> None:
+    U, X, w, _, _ = lens_data(3, 4).flat()
+    with pytest.raises(EstimationError) as err:
+        fit_radial_map(U, X, w, 3, True, what="radial forward")
+    assert err.value.message == (
+        "radial forward: fewer usable nodes (12) than parameters (13) of a radial model "
+        "with 3 radial terms and tangential terms"
+    )
+    with pytest.raises(ParameterError) as perr:
+        fit_radial_map(U, X, w, 5, True)
+    assert perr.value.message == "radial_terms must be between 1 and 4, got 5"
+    # an affine device has no distortion centre to find
+    plate = Plate(9, 9, 10.0, 10.0)
+    m = Measurement(plate, (plate.ideal_nodes() * 1000.0 + [7.0, -3.0])[None])
+    U, X, w, _, _ = NodeData.of_measurement(m).flat()
+    with pytest.raises(EstimationError) as cerr:
+        fit_radial_map(U, X, w, 2, True, what="radial forward")
+    assert cerr.value.message.startswith("radial forward: ")
+    assert (
+        ("outside the measured area" in cerr.value.message)
+        or ("did not converge" in cerr.value.message)
+        or ("determine only" in cerr.value.message)
+    )
+
+
+@pytest.mark.parametrize("value", [0, 5, "3", True])
+def test_bad_radial_terms_are_refused(value) -> None:
+    with pytest.raises(ParameterError) as err:
+        FitParams(method="radial", radial_terms=value)
+    assert err.value.field == "radial_terms"
+
+
+def test_spline_residual_needs_every_node() -> None:
+    with pytest.raises(ParameterError) as err:
+        FitParams(method="combined", residual_interpolant="spline", residual_step=2)
+    assert err.value.message == (
+        "residual_step must be 1 with residual_interpolant 'spline' (the spline takes every "
+        "node and chooses its own smoothing), got 2"
+    )
+
+
+def test_the_spline_is_the_bicubic_of_the_smoothed_values() -> None:
+    plate = Plate(7, 9, 10.0, 10.0)
+    data = NodeData.of_measurement(simulate_plate(plate, seed=1).measurement)
+    rng = np.random.default_rng(0)
+    residuals = rng.normal(0.0, 1e-3, (7, 9, 2))
+    table = spline_table(data.lattice, np.ones((7, 9), bool), residuals)
+    smoother = GridSmoother(7, 9)
+    xy = points_on_plate(plate, 500, seed=4)
+    out = np.zeros_like(xy)
+    table.add_to(data.lattice, xy, out)
+    fi = (xy[:, 1] - data.lattice.y0) / data.lattice.step_y
+    fj = (xy[:, 0] - data.lattice.x0) / data.lattice.step_x
+    for o, name in enumerate(("x", "y")):
+        z = smoother._solve(
+            residuals[..., o], np.ones((7, 9), bool), table.smoothing[name]["lambda"]
+        )
+        ref = RectBivariateSpline(np.arange(7.0), np.arange(9.0), z, kx=3, ky=3, s=0)
+        assert_allclose(out[:, o], ref.ev(fi, fj), atol=1e-15)
+
+
+def test_gcv_smooths_noise_away_and_keeps_a_signal() -> None:
+    rng = np.random.default_rng(3)
+    i, j = np.meshgrid(np.arange(25), np.arange(31), indexing="ij")
+    valid = np.ones((25, 31), bool)
+    smoother = GridSmoother(25, 31)
+    _, noise_only = smoother.smooth(rng.normal(0, 1.0, (25, 31)), valid)
+    signal = 3.0 * np.sin(i / 3.0) * np.cos(j / 4.0)
+    z, with_signal = smoother.smooth(signal + rng.normal(0, 0.1, (25, 31)), valid)
+    assert noise_only["edf"] < 10  # nearly the bilinear null space
+    assert with_signal["edf"] > 100
+    assert np.sqrt(np.mean((z - signal) ** 2)) < 0.07  # below the 0.1 noise
+
+
+def test_missing_nodes_are_solved_exactly() -> None:
+    rng = np.random.default_rng(5)
+    y = rng.normal(0, 1.0, (8, 10))
+    valid = rng.random((8, 10)) > 0.2
+    smoother = GridSmoother(8, 10)
+    z = smoother._solve(y, valid, 0.3)
+    P = np.kron(smoother.Py, np.eye(10)) + np.kron(np.eye(8), smoother.Px)
+    W = np.diag(valid.ravel().astype(float))
+    direct = np.linalg.solve(W + 0.3 * P, W @ np.where(valid, y, 0.0).ravel())
+    assert_allclose(z.ravel(), direct, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"method": "poly", "degree": 3},
+        {"method": "poly", "degree": 5, "basis": "legendre"},
+        {"method": "radial", "radial_terms": 2},
+    ],
+)
+def test_closed_form_cross_validation_equals_refitting(params) -> None:
+    """The poly's closed form is exact; the radial one agrees to first order."""
+    plate = Plate(8, 9, 10.0, 10.0)
+    if params["method"] == "radial":
+        plate = camera_plate(8, 9)
+        dev = SimulatedDevice.camera_lens("brown-barrel", plate)
+    else:
+        dev = SimulatedDevice.film_scanner(plate)
+    data = NodeData.of_measurement(simulate_plate(plate, dev, seed=6).measurement)
+    p = FitParams(**params)
+    cv = cross_validate(data, p)
+    U, X, _, rows, cols = data.flat()
+    folds = fold_ids(U.shape[0])
+    refit = np.empty_like(U)
+    for f in range(int(folds.max()) + 1):
+        idx = np.flatnonzero(folds == f)
+        measured, weights = np.array(data.measured), np.array(data.weights)
+        measured[rows[idx], cols[idx]] = np.nan
+        weights[rows[idx], cols[idx]] = 0.0
+        model = fit_model(NodeData(data.lattice, measured, weights), p)
+        refit[idx] = (X[idx] - model.forward(U[idx]).points) * 1000.0
+    tol = 1e-9 if params["method"] == "poly" else 0.02 * np.abs(refit).max()
+    assert_allclose(cv.forward, refit, atol=tol)
