@@ -83,7 +83,25 @@ PLOT_TITLES = {
         "Residual histograms",
         "Histograms of R over the field and per quadrant, and of signed R_x, R_y",
     ),
+    "uncertainty": (
+        "Uncertainty of a transformed point",
+        "Heat map of the forward standard uncertainty √(u_x² + u_y²) in µm over the plate",
+    ),
 }
+
+
+def plot_alt(kind: str, report: Mapping[str, Any]) -> str:
+    """The alt text of a plot on the calibration page, with the figures it shows."""
+    alt = PLOT_TITLES[kind][1]
+    n_outliers = len(report.get("outliers") or [])
+    if kind == "uncertainty":
+        largest = ((report.get("uncertainty") or {}).get("forward") or {}).get("largest")
+        if not isinstance(largest, int | float):
+            return "No uncertainty maps: this calibration was fitted before they existed"
+        alt += f"; largest {largest:.2f} µm"
+    if kind in ("uncertainty", "residuals", "distortion") and n_outliers:
+        alt += f"; {n_outliers} misplaced cross{'es' if n_outliers != 1 else ''} marked"
+    return alt
 
 
 # ----------------------------------------------------------------------------- state
@@ -380,7 +398,12 @@ def calibration_page(
     report = view.report
     context = {
         "view": view,
-        "plots": [(kind, *PLOT_TITLES[kind]) for kind in PLOT_KINDS if kind in PLOT_TITLES],
+        "plots": [
+            (kind, PLOT_TITLES[kind][0], plot_alt(kind, report))
+            for kind in PLOT_KINDS
+            if kind in PLOT_TITLES
+        ],
+        "outliers": service.outlier_rows(report),
         "tables": service.residual_tables(report),
         "inverse_table": service.inverse_table(report, view.device.unit),
         "stability_table": service.stability_table(report),

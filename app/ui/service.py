@@ -375,14 +375,16 @@ def plate_table(
             if (i, j) in filled:
                 classes.append("filled")
             if value is None:
-                cells.append(
-                    Cell("—", 0, " ".join([*classes, "missing"]), f"row {i}, col {j}: not measured")
+                why = _mark_title(
+                    mark.split(" ")[:1] if "rejected" not in mark else ["outlier-rejected"]
                 )
+                title = f"row {i}, col {j}: " + (why or "not measured")
+                cells.append(Cell("—", 0, " ".join([*classes, "missing"]), title))
                 continue
             text = f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
             title = f"row {i}, col {j}: {text}" + (f" {unit}" if unit else "")
             if mark:
-                title += f" ({mark})"
+                title += f" ({_mark_title(mark.split(' '))})"
             if signed and value < 0:
                 classes.append("neg")
             level = _heat(value, top) if shade else 0
@@ -391,11 +393,82 @@ def plate_table(
     return PlateTable(caption, unit, list(range(n_cols)), table_rows)
 
 
+#: What a table mark means, for the cells' titles.
+MARK_TITLES = {
+    "rmax": "largest residual",
+    "flagged": "flagged by the stability test",
+    "outlier": "misplaced cross",
+    "outlier-rejected": "misplaced cross, left out of the fit",
+}
+
+
+def _mark_title(classes: Sequence[str]) -> str:
+    if "outlier-rejected" in classes:
+        classes = [c for c in classes if c != "outlier"]
+    return ", ".join(MARK_TITLES.get(c, c) for c in classes if c)
+
+
+@dataclass(frozen=True)
+class OutlierRow:
+    """One misplaced cross of ``report.outliers``: its held-out residual (µm) and score."""
+
+    row: int
+    col: int
+    rx: float | None
+    ry: float | None
+    score: float | None
+
+    @property
+    def r(self) -> float | None:
+        return None if self.rx is None or self.ry is None else math.hypot(self.rx, self.ry)
+
+
+def _number(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    return float(value) if math.isfinite(value) else None
+
+
+def outlier_rows(report: Mapping[str, Any]) -> list[OutlierRow]:
+    """``report.outliers`` as table rows, in the report's order (worst first)."""
+    out = []
+    for item in report.get("outliers") or []:
+        if not isinstance(item, Mapping):
+            continue
+        row, col = item.get("row"), item.get("col")
+        if not isinstance(row, int) or not isinstance(col, int):
+            continue
+        res = item.get("residual_um")
+        rx, ry = (
+            (res[0], res[1]) if isinstance(res, list | tuple) and len(res) == 2 else (None, None)
+        )
+        out.append(OutlierRow(row, col, _number(rx), _number(ry), _number(item.get("score"))))
+    return out
+
+
+def _outlier_marks(report: Mapping[str, Any]) -> dict[tuple[int, int], str]:
+    mode = (report.get("outlier_test") or {}).get("mode")
+    mark = "outlier outlier-rejected" if mode == "reject" else "outlier"
+    return {(o.row, o.col): mark for o in outlier_rows(report)}
+
+
+def _merge(*marks: Mapping[tuple[int, int], str]) -> dict[tuple[int, int], str]:
+    """Several node marks into one class string per node (the first names the title of an
+    empty cell)."""
+    out: dict[tuple[int, int], str] = {}
+    for m in marks:
+        for node, cls in m.items():
+            out[node] = f"{out[node]} {cls}" if node in out else cls
+    return out
+
+
 def residual_tables(report: Mapping[str, Any]) -> list[PlateTable]:
-    """Forward R_x, R_y, R (µm) with R_max and stability-flagged nodes marked."""
+    """Forward R_x, R_y, R (µm) with R_max, stability-flagged nodes and misplaced crosses
+    marked."""
     forward = report.get("forward") or {}
     residuals = forward.get("residuals") or {}
     flagged: dict[tuple[int, int], str] = dict.fromkeys(_flagged(report), "flagged")
+    outliers = _outlier_marks(report)
     at = (forward.get("figures") or {}).get("R_max_at")
     r_max: dict[tuple[int, int], str] = {}
     if isinstance(at, list) and len(at) == 2:
@@ -408,7 +481,7 @@ def residual_tables(report: Mapping[str, Any]) -> list[PlateTable]:
             "µm",
             digits=2,
             signed=False,
-            marks={**flagged, **r_max},
+            marks=_merge(outliers, flagged, r_max),
         ),
         plate_table(
             report,
@@ -417,7 +490,7 @@ def residual_tables(report: Mapping[str, Any]) -> list[PlateTable]:
             "µm",
             digits=2,
             signed=True,
-            marks=r_max,
+            marks=_merge(outliers, r_max),
         ),
         plate_table(
             report,
@@ -426,7 +499,7 @@ def residual_tables(report: Mapping[str, Any]) -> list[PlateTable]:
             "µm",
             digits=2,
             signed=True,
-            marks=r_max,
+            marks=_merge(outliers, r_max),
         ),
     ]
 
@@ -434,7 +507,13 @@ def residual_tables(report: Mapping[str, Any]) -> list[PlateTable]:
 def inverse_table(report: Mapping[str, Any], unit: str) -> PlateTable:
     residuals = (report.get("inverse") or {}).get("residuals") or {}
     return plate_table(
-        report, residuals.get("r"), "Inverse residual R (u, v)", unit, digits=4, signed=False
+        report,
+        residuals.get("r"),
+        "Inverse residual R (u, v)",
+        unit,
+        digits=4,
+        signed=False,
+        marks=_outlier_marks(report),
     )
 
 

@@ -181,9 +181,14 @@ def test_admin_browses_compares_and_activates(chromium: Any, site: Site) -> None
     page.locator("#timeline").get_by_role("link", name="v3").click()
     page.wait_for_url("**/calibrations/3")
     page.wait_for_load_state("load")
-    tab.assert_images_loaded(4)
+    tab.assert_images_loaded(5)
     kinds = page.eval_on_selector_all("img[data-kind]", "els => els.map(e => e.dataset.kind)")
-    assert kinds == ["distortion", "surface", "residuals", "histogram"]
+    assert kinds == ["distortion", "surface", "residuals", "histogram", "uncertainty"]
+    # The uncertainty map decoded (naturalWidth checked above) and its figures shown.
+    alt = page.locator("img[data-kind=uncertainty]").get_attribute("alt") or ""
+    assert alt.startswith("Heat map of the forward standard uncertainty") and "largest" in alt
+    assert float(page.locator("#uncertainty-figures [data-figure=u_max]").inner_text()) > 0
+    assert "No misplaced cross found." in page.locator("#outliers").inner_text()
     assert page.locator("#stability-table td.flagged").count() > 0
     tab.shot("04-calibration-v3")
 
