@@ -50,7 +50,7 @@ from .errors import CalibrationError
 from .lattice import Lattice, NodeData
 from .models import CalibrationModel
 from .models.radial import fit_radial_map
-from .models.residual import ResidualTable, coarse_indices, harmonic_fill
+from .models.residual import ResidualTable, coarse_indices, grid_smoother, harmonic_fill
 from .params import FitParams
 from .plate import Measurement
 from .poly import Window, fit_poly
@@ -289,11 +289,15 @@ def uncertainty_of(
         ok = np.isfinite(cv_res).all(axis=1)
         sq = cv_res[ok] ** 2
         mse = sq.mean(axis=0) if ok.sum() > 1 else np.zeros(2)
-        # The excess over noise counts as model error only beyond its own
-        # standard error: otherwise a correct model's estimate is pure sampling noise.
+        # The plate-wide excess over noise counts only beyond its own standard error:
+        # below that it is the estimate's sampling noise, not a model error.
         se = sq.std(axis=0, ddof=1) / np.sqrt(max(int(ok.sum()), 1)) if ok.sum() > 1 else 0.0
-        bias2 = np.maximum(0.0, mse - noise * (1.0 + h.mean(axis=0)) - se)
-        node = np.sqrt(noise[None, :] * h + bias2[None, :])
+        excess = np.maximum(0.0, mse - noise * (1.0 + h.mean(axis=0)) - se)
+        # Either view of the model error can miss what the other sees: a coherent local
+        # misfit below the plate-wide significance, or an error that varies faster
+        # than the plate step (the smoothing cannot keep it; the plate-wide excess does).
+        bias2 = np.maximum(_systematic(cv_res, data, rows, cols), excess[None, :])
+        node = np.sqrt(noise[None, :] * h + bias2)
         table = np.full((*data.shape, 2), np.nan)
         table[rows, cols] = node
         valid = data.valid
@@ -305,12 +309,39 @@ def uncertainty_of(
         info[name] = {
             "figures_unit": "um" if name == "forward" else "device",
             "noise": (np.sqrt(noise) * scale).tolist(),
-            "model_error": (np.sqrt(bias2) * scale).tolist(),
+            "model_error": (np.sqrt(bias2.mean(axis=0)) * scale).tolist(),
             "mean_leverage": h.mean(axis=0).tolist(),
             "largest": maps[-1].largest * scale,
         }
     info["noise_source"] = noise_source
     return Uncertainty(maps[0], maps[1], info)
+
+
+def _systematic(
+    cv_res: FloatArray, data: NodeData, rows: NDArray[np.int64], cols: NDArray[np.int64]
+) -> FloatArray:
+    """(n, 2) squared model error at each node: the held-out residuals smoothed over the
+    plate (λ by GCV), squared.
+
+    A model's own error is spatially coherent, the noise in held-out residuals is not:
+    the smoothing keeps the first and averages the second away (on pure noise GCV
+    smooths down to the bilinear part, whose square is the few-parts-in-n variance that
+    the estimate's own noise leaves — an honest allowance for it).
+    """
+    valid = np.zeros(data.shape, dtype=bool)
+    valid[rows, cols] = True
+    out = np.zeros((rows.size, 2))
+    ok = np.isfinite(cv_res).all(axis=1)
+    valid[rows[~ok], cols[~ok]] = False
+    if valid.sum() < 4:
+        return out
+    smoother = grid_smoother(*data.shape)
+    for c in range(2):
+        grid = np.full(data.shape, np.nan)
+        grid[rows[ok], cols[ok]] = cv_res[ok, c]
+        z, _ = smoother.smooth(grid, valid)
+        out[:, c] = z[rows, cols] ** 2
+    return out
 
 
 # --------------------------------------------------------------------------- outliers

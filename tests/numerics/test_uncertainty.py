@@ -19,10 +19,11 @@ from .conftest import points_on_plate
 
 CASES = [
     ("scanner", Plate(13, 20, 10.0, 10.0), 5, {"method": "poly", "degree": 5}),
-    # Not here, known to fail (see the README): one reading per node on the film scanner
-    # (its ripples, 2.5 and 3.5 plate steps long, look like noise to every single-reading
-    # estimate) and degree 2 on the measuring table (a 0.2 µm systematic misfit that the
-    # cross-validation cannot tell from its own sampling noise): RMS ratios 1.8.
+    ("scanner", Plate(13, 20, 10.0, 10.0), 1, {"method": "poly", "degree": 5}),
+    # Not here, known to fail on some seeds (see the README and
+    # bench/accuracy_uncertainty.py): the measuring table on a 9 × 11 plate, whose
+    # 0.2 µm systematic misfit the cross-validation of 99 nodes cannot always tell from
+    # its own sampling noise (RMS ratios 0.74–1.92 over three seeds).
     ("lens", camera_plate(9, 13), 5, {"method": "radial"}),
     ("lens", camera_plate(9, 13), 1, {"method": "radial"}),
     ("lens", camera_plate(13, 19), 3, {"method": "combined", "residual_interpolant": "spline"}),
