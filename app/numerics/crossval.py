@@ -112,20 +112,27 @@ def cross_validate(data: NodeData, params: FitParams) -> CrossValidation:
 
 def _held_out(Q: FloatArray, ew: FloatArray, folds: NDArray[np.int64]) -> FloatArray:
     """(I − H_FF)⁻¹ e_F per fold, for weighted residuals ``ew`` (m, c) of the rows of a
-    weighted design with orthonormal basis ``Q``; NaN for a fold the rest cannot
-    predict (leverage 1)."""
+    weighted design with orthonormal basis ``Q`` (m, p); NaN for a fold the rest cannot
+    predict (leverage 1).
+
+    By Woodbury, (I − Q_F Q_Fᵀ)⁻¹ = I + Q_F (I − Q_Fᵀ Q_F)⁻¹ Q_Fᵀ: a p × p solve per fold
+    instead of one the size of the fold.
+    """
     out = np.full_like(ew, np.nan)
+    p = Q.shape[1]
     for f in range(int(folds.max()) + 1):
         idx = np.flatnonzero(folds == f)
         QF = Q[idx]
-        A = np.eye(idx.size) - QF @ QF.T
+        inner = np.eye(p) - QF.T @ QF
         try:
-            factor = scipy.linalg.cho_factor(A)
+            factor = scipy.linalg.cho_factor(inner)
         except np.linalg.LinAlgError:
             continue
-        # A pivot near 0: a node the others cannot predict (left NaN).
-        if np.min(np.abs(np.diag(factor[0]))) ** 2 > 1e-12:
-            out[idx] = scipy.linalg.cho_solve(factor, ew[idx])
+        # A pivot near 0: the fold holds a direction no other node constrains.
+        if np.min(np.abs(np.diag(factor[0]))) ** 2 <= 1e-12:
+            continue
+        e = ew[idx]
+        out[idx] = e + QF @ scipy.linalg.cho_solve(factor, QF.T @ e)
     return out
 
 
