@@ -88,7 +88,7 @@ def run_demo(settings: Settings, host: str = "127.0.0.1", port: int = 8000) -> N
                 json={
                     "id": DEVICE_ID,
                     "name": "Demo film scanner (simulated)",
-                    "unit": "mm",
+                    "unit": "counts",
                     "description": "created by python -m app demo",
                     "profile": {"preset": "scanner"},
                 },

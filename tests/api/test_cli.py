@@ -49,3 +49,9 @@ def test_demo_creates_an_active_calibration(
     out = capsys.readouterr().out
     assert "Demo device 'demo-scanner': calibration version 1 (poly," in out
     assert "curl -s -X POST http://127.0.0.1:8000/v1/devices/demo-scanner/transform/forward" in out
+    # The simulated film scanner reads counts (1000 per mm around 100 000), not mm.
+    engine = create_engine(cli_database)
+    with engine.connect() as conn:
+        unit = conn.execute(text("SELECT unit FROM devices WHERE id = 'demo-scanner'")).scalar()
+    engine.dispose()
+    assert unit == "counts"
