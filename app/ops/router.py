@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Request
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy import text
@@ -10,13 +12,28 @@ from app.core.db import Database
 from app.core.errors import problem_response
 from app.core.metrics import REGISTRY
 from app.core.migrate import SchemaOutdatedError, check_schema
+from app.core.openapi import problems
 from app.core.responses import json_response
 
 router = APIRouter(tags=["operations"])
 
 
+def _status(value: str) -> dict[str, Any]:
+    """The documented body of /healthz and /readyz: ``{"status": value}``."""
+    return {
+        "type": "object",
+        "properties": {"status": {"type": "string", "enum": [value]}},
+        "required": ["status"],
+    }
+
+
 @router.get(
-    "/healthz", responses={200: {"content": {"application/json": {"example": {"status": "ok"}}}}}
+    "/healthz",
+    responses={
+        200: {
+            "content": {"application/json": {"schema": _status("ok"), "example": {"status": "ok"}}}
+        }
+    },
 )
 async def healthz() -> Response:
     """Liveness: the process answers."""
@@ -35,11 +52,25 @@ def _readiness(db: Database) -> str | None:
     return None
 
 
+def _not_ready() -> dict[str, Any]:
+    """The 503 of /readyz: a problem detail saying what is not ready."""
+    response = problems(503)[503]
+    response["description"] = "Database down or schema outdated"
+    example = response["content"]["application/problem+json"]["example"]
+    example["detail"] = "database unreachable: OperationalError: connection refused"
+    example["instance"] = "/readyz"
+    return response
+
+
 @router.get(
     "/readyz",
     responses={
-        200: {"content": {"application/json": {"example": {"status": "ready"}}}},
-        503: {"description": "Database down or schema outdated"},
+        200: {
+            "content": {
+                "application/json": {"schema": _status("ready"), "example": {"status": "ready"}}
+            }
+        },
+        503: _not_ready(),
     },
 )
 async def readyz(request: Request) -> Response:
