@@ -126,3 +126,5 @@ def test_readme_walkthrough_runs_verbatim(server: Server, tmp_path: Path) -> Non
     assert (tmp_path / "out.f64").stat().st_size == 10_000 * 2 * 8
     assert '"format"' in (tmp_path / "model-v3.json").read_text()
     assert (tmp_path / "calib-generated").is_dir()
+    assert np.load(tmp_path / "map-v2.npy").shape == (97, 153, 4)
+    assert (tmp_path / "residuals-v2.csv").read_text().count("\n") == 976

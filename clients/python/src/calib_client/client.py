@@ -296,6 +296,10 @@ class Client:
                 return
             params["cursor"] = page["next"]
 
+    def get_json(self, path: str, **params: Any) -> Any:
+        """Any GET of the API (``/v1/devices/scanner-2/calibrations/3``), decoded."""
+        return self._request("GET", path, params=params).json()
+
     def model(self, device_id: str, version: int) -> dict[str, Any]:
         """The exported model document of a calibration (evaluate it with :func:`load_model`)."""
         result: dict[str, Any] = self._request(
