@@ -175,7 +175,8 @@ def test_plots_and_etags(client: TestClient, keys: Keys) -> None:
     r = client.get(f"{base}/plots/pie.svg", headers=keys.reader)
     assert r.status_code == 404
     assert r.json()["detail"] == (
-        "no plot 'pie.svg'; plots are {distortion, surface, residuals, histogram}.svg or .png"
+        "no plot 'pie.svg'; plots are {distortion, surface, residuals, histogram, uncertainty}"
+        ".svg or .png"
     )
     r = client.get(base, headers=keys.reader)
     etag = r.headers["etag"]

@@ -681,7 +681,8 @@ CASES: list[tuple[str, str, str, Any, str, int, str, str | None]] = [
         lambda w: {**POINT, "params": {"verison": "1", "x": "2"}},
         "reader",
         422,
-        "unknown query parameters 'verison', 'x'; this endpoint takes: version, at, extrapolation",
+        "unknown query parameters 'verison', 'x'; this endpoint takes: version, at, "
+        "extrapolation, uncertainty",
         "query.verison",
     ),
     (
