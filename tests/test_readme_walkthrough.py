@@ -112,6 +112,7 @@ def test_readme_walkthrough_runs_verbatim(server: Server, tmp_path: Path) -> Non
     with httpx.Client(base_url=server.url, headers=ADMIN, timeout=30) as api:
         device = api.get("/v1/devices/scanner-2").raise_for_status().json()
         assert device["unit"] == "counts" and device["profile"]["preset"] == "realtime"
+        assert '"due": true' in run.stdout and "(max_age_days 365)" in run.stdout
         items = api.get("/v1/devices/scanner-2/calibrations").json()["items"]
         by_version = {c["version"]: c for c in items}
         assert set(by_version) >= {1, 2, 3}

@@ -6,7 +6,9 @@ by raw path, so that the label set stays bounded.
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Histogram
+from collections.abc import Mapping
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 REGISTRY = CollectorRegistry(auto_describe=True)
 
@@ -70,3 +72,27 @@ MODEL_CACHE = Counter(
     ("result",),
     registry=REGISTRY,
 )
+
+
+def device_gauges(due: Mapping[str, tuple[bool, float | None]]) -> bytes:
+    """``calib_active_calibration_age_seconds`` and ``calib_recalibration_due`` per device,
+    from ``{device: (due, age_seconds | None)}`` read at scrape time (a registry of its own,
+    so that a device deleted or recalibrated since never lingers)."""
+    registry = CollectorRegistry(auto_describe=True)
+    age = Gauge(
+        "calib_active_calibration_age_seconds",
+        "Age of the active calibration (now - its valid_from), per device.",
+        ("device",),
+        registry=registry,
+    )
+    flag = Gauge(
+        "calib_recalibration_due",
+        "1 when the device is due for recalibration (see GET /v1/devices/{id}), else 0.",
+        ("device",),
+        registry=registry,
+    )
+    for device, (is_due, seconds) in sorted(due.items()):
+        if seconds is not None:
+            age.labels(device).set(seconds)
+        flag.labels(device).set(1.0 if is_due else 0.0)
+    return generate_latest(registry)

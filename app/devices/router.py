@@ -41,7 +41,8 @@ def list_devices(
     after = decode_str_cursor(cursor)
     devices = service.list_devices(session, limit=limit, after=after)
     active = service.active_versions(session, [d.id for d in devices])
-    items = [service.to_read(d, active.get(d.id)) for d in devices]
+    due = service.due_status(session, devices)
+    items = [service.to_read(d, active.get(d.id), due[d.id]) for d in devices]
     nxt = encode_cursor(devices[-1].id) if len(devices) == limit else None
     return DeviceList(items=items, next=nxt)
 
@@ -50,7 +51,8 @@ def list_devices(
 def get_device(device_id: str, session: ReadSession, _: Reader) -> DeviceRead:
     """One device with its profile, resolved parameters and active version."""
     device = service.get_device(session, device_id)
-    return service.to_read(device, service.active_versions(session, [device_id]).get(device_id))
+    active = service.active_versions(session, [device_id]).get(device_id)
+    return service.to_read(device, active, service.due_status(session, [device])[device_id])
 
 
 @router.patch("/{device_id}", response_model=DeviceRead, responses=problems(401, 403, 404, 422))
@@ -59,7 +61,8 @@ def update_device(
 ) -> DeviceRead:
     """Change name, description or profile; the change is recorded in the audit log."""
     device = service.update_device(session, device_id, body, actor=principal.key_id)
-    return service.to_read(device, service.active_versions(session, [device_id]).get(device_id))
+    active = service.active_versions(session, [device_id]).get(device_id)
+    return service.to_read(device, active, service.due_status(session, [device])[device_id])
 
 
 @router.get("/{device_id}/audit", response_model=AuditList, responses=problems(401, 404))

@@ -66,6 +66,10 @@ class DeviceRead(BaseModel):
                     "profile": PROFILE_EXAMPLE,
                     "active_version": 3,
                     "resolved_params": {"method": "poly", "degree": 4},
+                    "due": True,
+                    "due_reasons": [
+                        "active calibration version 3 is 31.2 days old (max_age_days 30)"
+                    ],
                     "created_at": "2025-01-01T00:00:00Z",
                     "updated_at": "2025-01-01T00:00:00Z",
                 }
@@ -80,6 +84,11 @@ class DeviceRead(BaseModel):
     profile: dict[str, Any]
     active_version: int | None
     resolved_params: dict[str, Any]
+    due: bool = Field(
+        description="Recalibration due: no active calibration, one older than the profile's "
+        "max_age_days, or a latest plate that fails the stability test."
+    )
+    due_reasons: list[str] = Field(description="Why it is due (empty when it is not).")
     created_at: datetime
     updated_at: datetime
 

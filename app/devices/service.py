@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
+from datetime import datetime
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.audit import service as audit
@@ -14,6 +16,7 @@ from app.core.db import utcnow
 from app.core.errors import AppError, calibration_error_problem
 from app.devices.models import Device
 from app.devices.schemas import DeviceCreate, DevicePatch, DeviceRead
+from app.grids.models import Grid
 from app.numerics.errors import ParameterError
 from app.numerics.params import FitParams
 
@@ -75,7 +78,77 @@ def active_versions(session: Session, device_ids: list[str]) -> dict[str, int]:
     return {device_id: version for device_id, version in rows}
 
 
-def to_read(device: Device, active_version: int | None) -> DeviceRead:
+@dataclass(frozen=True)
+class Due:
+    """Whether a device needs recalibrating, and why; the active calibration's age."""
+
+    due: bool
+    reasons: list[str]
+    age_seconds: float | None
+
+
+def all_due(session: Session, now: datetime | None = None) -> dict[str, Due]:
+    """:func:`due_status` of every device (the ``/metrics`` gauges)."""
+    return due_status(session, list(session.scalars(select(Device).order_by(Device.id))), now)
+
+
+def due_status(
+    session: Session, devices: list[Device], now: datetime | None = None
+) -> dict[str, Due]:
+    """Recalibration due: no active calibration, an active calibration whose plate
+    (``valid_from``) is older than the profile's ``max_age_days``, or a latest plate that
+    fails the stability test (``drifting``). Two queries for any number of devices."""
+    if not devices:
+        return {}
+    now = now or utcnow()
+    ids = [d.id for d in devices]
+    active = {
+        device_id: (version, valid_from)
+        for device_id, version, valid_from in session.execute(
+            select(Calibration.device_id, Calibration.version, Calibration.valid_from).where(
+                Calibration.device_id.in_(ids), Calibration.status == "active"
+            )
+        )
+    }
+    latest = (
+        select(Grid.device_id, func.max(Grid.created_at).label("at"))
+        .where(Grid.device_id.in_(ids))
+        .group_by(Grid.device_id)
+        .subquery()
+    )
+    verdicts: dict[str, tuple[str, Any]] = {}
+    for device_id, grid_id, stability in session.execute(
+        select(Grid.device_id, Grid.id, Grid.stability)
+        .join(latest, (Grid.device_id == latest.c.device_id) & (Grid.created_at == latest.c.at))
+        .order_by(Grid.id)
+    ):
+        verdicts[device_id] = (grid_id, (stability or {}).get("verdict"))
+    out = {}
+    for device in devices:
+        reasons = []
+        age = None
+        if device.id not in active:
+            reasons.append("no active calibration")
+        else:
+            version, valid_from = active[device.id]
+            age = (now - valid_from).total_seconds()
+            try:
+                limit = resolve_params(device.profile, field="profile").max_age_days
+            except AppError:
+                limit = None
+            if limit is not None and age > limit * 86400.0:
+                reasons.append(
+                    f"active calibration version {version} is {age / 86400.0:.1f} days old "
+                    f"(max_age_days {limit:g})"
+                )
+        grid = verdicts.get(device.id)
+        if grid is not None and grid[1] == "drifting":
+            reasons.append(f"latest plate {grid[0]} fails the stability test (drifting)")
+        out[device.id] = Due(bool(reasons), reasons, age)
+    return out
+
+
+def to_read(device: Device, active_version: int | None, due: Due | None = None) -> DeviceRead:
     return DeviceRead(
         id=device.id,
         name=device.name,
@@ -84,6 +157,14 @@ def to_read(device: Device, active_version: int | None) -> DeviceRead:
         profile=device.profile,
         active_version=active_version,
         resolved_params=resolve_params(device.profile, field="profile").to_dict(),
+        due=due.due if due is not None else active_version is None,
+        due_reasons=(
+            due.reasons
+            if due is not None
+            else ["no active calibration"]
+            if active_version is None
+            else []
+        ),
         created_at=device.created_at,
         updated_at=device.updated_at,
     )

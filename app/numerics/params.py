@@ -62,6 +62,8 @@ class FitParams:
     max_outlier_fraction: float = 0.05
     #: Threshold on the largest forward standard uncertainty over the plate, µm.
     max_uncertainty_um: float | None = None
+    #: Recalibration due once the active calibration's plate is older than this (days).
+    max_age_days: float | None = None
 
     def __post_init__(self) -> None:
         _check_choice("method", self.method, METHODS)
@@ -80,6 +82,12 @@ class FitParams:
                 raise ParameterError(
                     f"{name} must be a positive number of µm or null, got {value!r}", name
                 )
+        age = self.max_age_days
+        if age is not None and (not _is_number(age) or not math.isfinite(age) or age <= 0):
+            raise ParameterError(
+                f"max_age_days must be a positive number of days or null, got {age!r}",
+                "max_age_days",
+            )
         p = self.stability_p
         if not _is_number(p) or not 0.0 < p < 0.5:
             raise ParameterError(

@@ -1,21 +1,25 @@
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 from fastapi import APIRouter, Request
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy import text
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from app.core.db import Database
 from app.core.errors import problem_response
-from app.core.metrics import REGISTRY
+from app.core.metrics import REGISTRY, device_gauges
 from app.core.migrate import SchemaOutdatedError, check_schema
 from app.core.openapi import problems
 from app.core.responses import json_response
+from app.devices import service as devices_service
 
 router = APIRouter(tags=["operations"])
+log = logging.getLogger("app.ops")
 
 
 def _status(value: str) -> dict[str, Any]:
@@ -88,6 +92,21 @@ async def readyz(request: Request) -> Response:
         200: {"content": {"text/plain": {"example": "calib_http_requests_total{...} 12.0"}}}
     },
 )
-async def metrics() -> Response:
-    """Prometheus metrics of this process."""
-    return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)
+async def metrics(request: Request) -> Response:
+    """Prometheus metrics of this process, and each device's calibration age and due flag
+    (read from the database at scrape time)."""
+    devices = await run_in_threadpool(_device_due, request.app.state.db)
+    body = generate_latest(REGISTRY) + device_gauges(devices)
+    return Response(body, media_type=CONTENT_TYPE_LATEST)
+
+
+def _device_due(db: Database) -> dict[str, tuple[bool, float | None]]:
+    """``{device: (due, age_seconds)}``; none while the database is down (the process's
+    own metrics are still served; /readyz says what is wrong)."""
+    try:
+        with db.read_session() as session:
+            due = devices_service.all_due(session)
+    except SQLAlchemyError:
+        log.warning("metrics: per-device gauges skipped, database unavailable", exc_info=True)
+        return {}
+    return {k: (v.due, v.age_seconds) for k, v in due.items()}

@@ -47,6 +47,8 @@ class DeviceRow:
     stability_verdict: str | None
     stability_message: str | None
     n_calibrations: int
+    due: bool = False
+    due_reasons: tuple[str, ...] = ()
 
 
 def _forward(summary: Mapping[str, Any] | None, name: str) -> float | None:
@@ -99,6 +101,7 @@ def device_rows(session: Session) -> list[DeviceRow]:
     }
     latest = _latest_calibrations(session)
     grids = _latest_grids(session)
+    due = devices.all_due(session)
     out = []
     for device in session.scalars(select(Device).order_by(Device.id)):
         act = active.get(device.id)
@@ -118,6 +121,8 @@ def device_rows(session: Session) -> list[DeviceRow]:
                 stability_verdict=stability.get("verdict"),
                 stability_message=stability.get("message"),
                 n_calibrations=count,
+                due=due[device.id].due,
+                due_reasons=tuple(due[device.id].reasons),
             )
         )
     return out

@@ -35,7 +35,8 @@ NPY = {"Content-Type": "application/x-npy"}
 KNOWN = (
     "method, degree, basis, residual_step, residual_values, weights, inverse, "
     "extrapolation, max_s_r_um, max_r_max_um, stability_p, auto_activate, radial_terms, "
-    "tangential, combined_base, residual_interpolant"
+    "tangential, combined_base, residual_interpolant, outliers, max_outlier_fraction, "
+    "max_uncertainty_um, max_age_days"
 )
 
 

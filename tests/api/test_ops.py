@@ -42,7 +42,10 @@ def test_metrics_count_requests_by_route_template(client: TestClient, keys: Keys
     assert 'calib_transforms_total{direction="forward",encoding="json"}' in text
     assert 'calib_transform_points_total{direction="forward"}' in text
     assert 'calib_fits_total{method="poly",outcome="accepted"}' in text
-    assert device not in text  # raw paths never become labels
+    # raw paths never become labels: the device id is only the label of the per-device gauges
+    per_device = f'{{device="{device}"}}'
+    assert device not in text.replace(per_device, "")
+    assert f"calib_active_calibration_age_seconds{per_device} " in text
 
 
 def test_openapi_documents_every_endpoint_with_examples(client: TestClient) -> None:
