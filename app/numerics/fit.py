@@ -29,7 +29,14 @@ from .poly import CONDITION_WARN
 from .report import accuracy_report, summary_of
 from .selection import select
 from .stability import linnik_test
-from .uncertainty import ALPHA, Outlier, find_outliers, reading_noise, uncertainty_of
+from .uncertainty import (
+    ALPHA,
+    Outlier,
+    find_outliers,
+    reading_noise,
+    reference_params,
+    uncertainty_of,
+)
 
 __all__ = ["FitResult", "acceptance", "fit", "fit_model", "model_problems"]
 
@@ -151,12 +158,18 @@ def _fit(
     n_nodes = int(data.valid.sum())
     outlier_cap = int(params.max_outlier_fraction * n_nodes) + 1
     if params.outliers != "keep" and isinstance(cv, CrossValidation):
-        outliers, cleaned, cleaned_cv = find_outliers(data, params, cv, outlier_cap)
+        tester = reference_params(params, data)
+        try:
+            test_cv = cv if tester == params else cross_validate(data, tester)
+            outliers, cleaned, _ = find_outliers(data, tester, test_cv, outlier_cap)
+        except CalibrationError:  # the reference cannot be fitted: nothing to test with
+            outliers = []
         if outliers and params.outliers == "reject":
             t0 = time.perf_counter()
-            data, cv = cleaned, cleaned_cv
+            data = cleaned
             model = fit_model(data, params)
             fit_time += time.perf_counter() - t0
+            cv = cross_validate(data, params)
     if isinstance(cv, CrossValidation):
         noise, source = reading_noise(measurement, data, _own_residuals(model, data))
         model = model.with_uncertainty(uncertainty_of(model, data, params, cv, noise, source))

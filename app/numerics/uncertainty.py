@@ -26,8 +26,10 @@ interpolated bilinearly at the plate position of a point — the output of a for
 transform, the input of an inverse one — clamped to the plate: one table lookup per
 point, paid only when asked for, and exported with the model.
 
-Misplaced crosses (SPEC 4.8). Each node's cross-validated (held-out) residual is
-standardised by a robust scale per coordinate (1.4826 · MAD), t = Σ_c (e_c / s_c)²,
+Misplaced crosses (SPEC 4.8). Each node's cross-validated (held-out) residual, less
+the smooth trend of all of them (what a model that does not fit leaves everywhere), is
+standardised per coordinate by the larger of 1.4826 · MAD and the RMS without the largest
+2 %, t = Σ_c (d_c / s_c)²,
 ≈ χ²(2) on a clean plate. The worst node is declared misplaced when its tail
 probability exp(−t/2) is below α/n (Bonferroni over the n nodes, α = :data:`ALPHA`:
 on a clean plate the chance that any node is listed is at most α), then the test is
@@ -363,20 +365,77 @@ class Outlier:
         }
 
 
-def _scores(cv: CrossValidation) -> FloatArray:
-    """(n,) t = Σ_c (e_c / s_c)², s_c the robust scale of the held-out residuals."""
+def _scores(cv: CrossValidation, leverage: FloatArray) -> FloatArray:
+    """(n,) t = Σ_c (d_c / s_c)², d the held-out residual less its smooth trend over the
+    plate, times √(1 − h), s_c the robust scale of d.
+
+    A held-out residual's variance grows with the node's leverage h, σ²/(1 − h) for
+    least squares: a corner predicted from one side only is not misplaced for missing
+    its prediction by more.
+
+    The trend (the held-out residuals smoothed over the lattice, λ by GCV) is what a
+    model that does not fit leaves everywhere — a degree 1 on a camera lens leaves its
+    barrel — and must not make the corners look misplaced; a misplaced cross is a spike
+    the smoothing does not follow.
+    """
     e = cv.forward
     ok = np.isfinite(e).all(axis=1)
-    med = np.median(e[ok], axis=0)
-    # Floored at SCALE_FLOOR_UM: on noise-free data every residual is rounding.
-    s = np.maximum(MAD_SCALE * np.median(np.abs(e[ok] - med), axis=0), SCALE_FLOOR_UM)
-    t = np.sum(((e - med) / s) ** 2, axis=1)
+    d = np.array(e)
+    if ok.sum() >= 4:
+        valid = np.zeros(cv.shape, dtype=bool)
+        valid[cv.rows[ok], cv.cols[ok]] = True
+        smoother = grid_smoother(*cv.shape)
+        for c in range(2):
+            grid = np.zeros(cv.shape)
+            grid[cv.rows[ok], cv.cols[ok]] = e[ok, c]
+            z, _ = smoother.smooth(grid, valid)
+            d[:, c] = e[:, c] - z[cv.rows, cv.cols]
+    d *= np.sqrt(np.clip(1.0 - leverage, 0.05, 1.0))
+    med = np.median(d[ok], axis=0)
+    dev = np.abs(d[ok] - med)
+    # The scale: the larger of the MAD's (robust to the misplaced crosses themselves)
+    # and the RMS without the largest 2 % (honest about tails heavier than a normal's,
+    # which a distortion faster than the plate step gives a clean plate); floored at
+    # SCALE_FLOOR_UM: on noise-free data every residual is rounding.
+    keep = max(int(dev.shape[0] * 0.98), 3)
+    trimmed = np.sqrt(np.mean(np.sort(dev, axis=0)[:keep] ** 2, axis=0))
+    s = np.maximum(np.maximum(MAD_SCALE * np.median(dev, axis=0), trimmed), SCALE_FLOOR_UM)
+    t = np.sum(((d - med) / s) ** 2, axis=1)
     return np.where(ok, t, 0.0)
 
 
 def threshold(n: int) -> float:
     """t above which a node is misplaced: P(χ²(2) > t) = ALPHA / n."""
     return -2.0 * math.log(ALPHA / max(n, 1))
+
+
+def reference_params(params: FitParams, data: NodeData) -> FitParams:
+    """The model whose held-out residuals test the nodes: a parametric one, whose
+    held-out residuals have the exactly known spread σ²/(1 − h) — the calibration's own
+    when it is a polynomial or the lens model, otherwise the polynomial of the highest
+    degree ≤ 5 the plate supports (an interpolant's held-out residuals carry every
+    distortion faster than two plate steps, and a flexible smoother's extrapolate
+    wildly at the corners)."""
+    if params.method in ("poly", "radial"):
+        return params
+    _, _, _, rows, cols = data.flat()
+    degree = 1
+    for d in (5, 4, 3, 2):
+        if (
+            min(np.unique(rows).size, np.unique(cols).size) > d
+            and rows.size >= 3 * (d + 1) * (d + 2) // 2
+        ):
+            degree = d
+            break
+    return params.replace(method="poly", degree=degree)
+
+
+def _leverage(data: NodeData, params: FitParams) -> FloatArray:
+    """(n, 2) leverage of each valid node in the forward fit of a parametric model."""
+    U, X, w, _, _ = data.flat()
+    if params.method == "radial":
+        return _radial_leverage(U, X, w, params, "radial forward")
+    return _poly_leverage(U, w, params.degree)
 
 
 def find_outliers(
@@ -389,7 +448,7 @@ def find_outliers(
     """
     found: list[Outlier] = []
     while len(found) < max_count:
-        t = _scores(cv)
+        t = _scores(cv, _leverage(data, params))
         n = int(t.size)
         k = int(np.argmax(t))
         if n < 4 or t[k] <= threshold(n):

@@ -113,8 +113,15 @@ def test_damaged_crosses_show_as_the_largest_residuals(admin: Api) -> None:
         {"method": "poly", "degree": 3},
         {"method": "combined", "degree": 3, "residual_step": 2},
     ):
+        # by default they are found, listed and left out of the fit
         cal = admin.fit(sc.dev, sc.grid_id, params, activate=False)
         rep = admin.calibration(sc.dev, cal["version"])["report"]
+        assert {(o["row"], o["col"]) for o in rep["outliers"]} == damaged, params
+        assert all(rep["nodes"]["outlier"][i][j] for i, j in damaged)
+        # kept in the fit, they are its largest residuals
+        cal = admin.fit(sc.dev, sc.grid_id, {**params, "outliers": "keep"}, activate=False)
+        rep = admin.calibration(sc.dev, cal["version"])["report"]
+        assert rep["outliers"] == []
         assert tuple(rep["forward"]["figures"]["R_max_at"]) in damaged, params
         r = _nan_table(rep["forward"]["residuals"]["r"])
         top2 = {
@@ -206,7 +213,9 @@ def test_misplaced_cross_is_not_a_500(
     if r.status_code == 201:
         cal = r.json()["calibration"]
         rep = admin.calibration(dev_id, cal["version"])["report"]
-        assert rep["warnings"] or cal["status"] == "rejected", "a folded table must be flagged"
+        listed = [(o["row"], o["col"]) for o in rep["outliers"]]
+        # found and left out (the default), or kept and its fold flagged
+        assert listed == [(3, 3)] or rep["warnings"] or cal["status"] == "rejected", listed
     else:
         body = assert_problem(r, 422)
         assert admin.list_all(f"/v1/devices/{dev_id}/grids") == []
