@@ -50,7 +50,8 @@ from tests.conftest import (
 )
 from tests.service.servers import Server, start_server
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("servers")]
+# Its own xdist group: not timing-sensitive, so it may run beside the server tests.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("fuzz")]
 
 DEVICE = "fuzz-device"
 GRID = "GRIDOFTHETARGET"  # stands for the real grid's id in drawn parameters and bodies
