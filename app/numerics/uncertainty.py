@@ -10,30 +10,38 @@ device. Per output coordinate c and plate node i,
 - σ_c² the variance of the node readings the fit sees (the node means): pooled from
   the repetitions' variances where the plate was measured more than once, otherwise
   from the second differences along rows and columns of the residuals of a low-degree
-  fit (a smooth distortion has almost none, noise has Var = 6σ²); in the forward
-  direction mapped to plate mm by the device's scale;
+  fit and of the calibration's own (a smooth distortion has almost none, noise has
+  Var = 6σ²), the smallest; in the forward direction mapped to plate mm by the
+  device's scale;
 - h_i the leverage of node i: exact for the polynomial (the hat matrix of its
   weighted design) and the radial model (of its Jacobian at the solution); for the
   refitted methods, the mean leverage the cross-validation implies
   (h̄ = 1 − Σ e_fit·e_cv / Σ e_cv², exact for a linear smoother; 1 for interpolation);
-- b_c² the model error, from the cross-validation: held out, a node's residual has
-  E e_cv² = σ² + Var(prediction) + bias², so b² = mean e_cv² − σ² (1 + mean h), counted
-  only beyond twice its standard error (below that it is the estimate's own sampling
-  noise: a correct model would otherwise be given a model error it does not have).
+- b_c(i)² the model error at node i, the larger of two views of the cross-validation:
+  the held-out residuals smoothed over the plate (λ by GCV) and squared — a model's
+  error is spatially coherent and survives the smoothing, the noise does not — and the
+  plate-wide excess of the held-out residuals over the noise (E e_cv² = σ² +
+  Var(prediction) + bias², so mean e_cv² − σ²(1 + mean h)), counted only beyond its own
+  standard error; the second catches an error that varies faster than the plate step,
+  which no smoothing keeps.
 
 The node values are tabulated on the plate lattice (``UncertaintyMap``) and
 interpolated bilinearly at the plate position of a point — the output of a forward
-transform, the input of an inverse one — clamped to the plate: one table lookup per
+transform, the input of an inverse one — extended outside the plate by its edge cells
+and never below its smallest node value: one table lookup per
 point, paid only when asked for, and exported with the model.
 
-Misplaced crosses (SPEC 4.8). Each node's cross-validated (held-out) residual, less
-the smooth trend of all of them (what a model that does not fit leaves everywhere), is
-standardised per coordinate by the larger of 1.4826 · MAD and the RMS without the largest
-2 %, t = Σ_c (d_c / s_c)²,
-≈ χ²(2) on a clean plate. The worst node is declared misplaced when its tail
-probability exp(−t/2) is below α/n (Bonferroni over the n nodes, α = :data:`ALPHA`:
-on a clean plate the chance that any node is listed is at most α), then the test is
-repeated without it, so one bad node cannot hide another.
+Misplaced crosses (SPEC 4.8). The nodes are tested with a parametric model (the
+calibration's own polynomial or lens model, otherwise the highest polynomial ≤ 5 the plate
+supports): an interpolant's held-out residuals carry every distortion faster than two
+plate steps, a flexible smoother's extrapolate wildly at the corners. Each node's held-out
+residual, less the smooth trend of all of them (what a model that does not fit leaves
+everywhere), times √(1 − h) (its leverage: a held-out residual's variance is σ²/(1 − h)),
+is standardised per coordinate by the larger of 1.4826 · MAD and the RMS without the
+largest 2 %; t = Σ_c (d_c / s_c)² ≈ χ²(2) on a clean plate. The worst node is declared
+misplaced when its tail probability exp(−t/2) is below α/n (Bonferroni over the n nodes,
+α = :data:`ALPHA`: on a clean plate the chance that any node is listed is at most α),
+then the test is repeated without it, so one bad node cannot hide another.
 """
 
 from __future__ import annotations
@@ -92,15 +100,17 @@ class UncertaintyMap:
             np.zeros(values.shape[:2], dtype=bool),
         )
         object.__setattr__(self, "_table", table)
+        object.__setattr__(self, "_floor", np.nanmin(values.reshape(-1, 2), axis=0))
 
     def at(self, plate_points: FloatArray) -> FloatArray:
-        """(N, 2) uncertainty at (N, 2) plate positions (mm), clamped to the plate."""
-        r = self.lattice.rect
-        pts = np.empty_like(plate_points)
-        np.clip(plate_points[:, 0], r[0], r[1], out=pts[:, 0])
-        np.clip(plate_points[:, 1], r[2], r[3], out=pts[:, 1])
-        out = np.zeros_like(pts)
-        kernel_calls.table_add(pts, self._table, self.lattice, out)  # type: ignore[attr-defined]
+        """(N, 2) uncertainty at (N, 2) plate positions (mm).
+
+        Outside the plate the edge cells' bilinear maps extend (the uncertainty grows
+        away from the plate where they rise), never below the smallest node value.
+        """
+        out = np.zeros_like(plate_points)
+        kernel_calls.table_add(plate_points, self._table, self.lattice, out)  # type: ignore[attr-defined]
+        np.maximum(out, self._floor, out=out)  # type: ignore[attr-defined]
         return out
 
     @property
@@ -131,7 +141,8 @@ class Uncertainty:
             "evaluation": (
                 "bilinear interpolation of the node values on the plate lattice at the "
                 "point's plate position (forward: the transformed point, inverse: the "
-                "input), clamped to the plate rectangle"
+                "input); outside the plate the edge cells' bilinear maps extend, never "
+                "below the smallest node value (per coordinate)"
             ),
         }
 

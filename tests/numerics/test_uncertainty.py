@@ -76,7 +76,7 @@ def test_uncertainty_is_exported_and_evaluated_offline_the_same() -> None:
     assert result.summary["forward"]["u_max"] == pytest.approx(largest)
 
 
-def test_uncertainty_at_a_node_is_the_node_value_and_clamped_outside() -> None:
+def test_uncertainty_at_a_node_is_the_node_value_and_bounded_outside() -> None:
     plate = Plate(7, 9, 10.0, 10.0)
     result = fit(simulate_plate(plate, repetitions=3, seed=4).measurement, FitParams(degree=3))
     maps = result.model.uncertainty
@@ -86,9 +86,9 @@ def test_uncertainty_at_a_node_is_the_node_value_and_clamped_outside() -> None:
     np.testing.assert_allclose(
         maps.inverse.at(ideal.reshape(-1, 2)), maps.inverse.values.reshape(-1, 2), rtol=1e-12
     )
-    corner = ideal[0, 0]
-    far = corner - [50.0, 50.0]
-    np.testing.assert_allclose(maps.forward.at(far[None]), maps.forward.at(corner[None]))
+    far = ideal[0, 0] - [50.0, 50.0]
+    floor = np.min(maps.forward.values.reshape(-1, 2), axis=0)
+    assert np.all(maps.forward.at(far[None])[0] >= floor)
 
 
 def test_a_bare_model_refuses_uncertainty() -> None:

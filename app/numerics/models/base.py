@@ -154,7 +154,11 @@ class CalibrationModel(ABC):
                 "uncertainty",
             )
         u = getattr(self.uncertainty, direction).at(plate_points)
-        u[~np.isfinite(result.points).all(axis=1)] = np.nan
+        # NaN points (not converged, or blanked by the policy) have no uncertainty;
+        # one sum finds them in a single pass over both columns.
+        blank = np.isnan(result.points[:, 0] + result.points[:, 1])
+        if blank.any():
+            u[blank] = np.nan
         return dataclasses.replace(result, uncertainty=u)
 
     def forward_point(self, u: float, v: float) -> tuple[float, float, bool]:
