@@ -34,6 +34,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -42,6 +43,7 @@ from app.numerics.fit import fit
 from app.numerics.lattice import NodeData
 from app.numerics.methods import fit_model
 from app.numerics.models import fit_combined, fit_grid, fit_polynomial, fit_radial
+from app.numerics.models import radial as radial_models
 from app.numerics.params import FitParams
 from app.numerics.plate import Plate
 from app.numerics.simulate import SimulatedDevice, camera_plate, lens_preset, simulate_plate
@@ -238,7 +240,16 @@ def fit_rows(rounds: int) -> list[str]:
     cases: list[tuple[Callable[[], object], np.ndarray | None]] = [
         (lambda m=m: fit(m, params), None) for m in plates
     ]
-    cases.append((lambda: fit_model(lens, radial), None))
+
+    # the memo of radial fits (the fit, its report and its cross-validation share one)
+    # would make every round after the first free: cleared before each
+    # (with one BLAS thread, as fit() runs every fit)
+    def radial_fit() -> object:
+        radial_models._memo.clear()
+        with threadpool_limits(limits=1, user_api="blas"):
+            return fit_model(lens, radial)
+
+    cases.append((radial_fit, None))
     times = round_robin(cases, rounds, budget_s=25.0)
     # auto: a few seconds a call, so three calls each
     auto = FitParams(method="auto")
