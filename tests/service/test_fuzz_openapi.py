@@ -227,3 +227,9 @@ def test_every_operation_was_exercised_past_authentication(target: Target) -> No
         if not any(200 <= s < 300 for s in statuses)
     ]
     assert not never, f"operations that never succeeded: {never}"
+
+
+def test_the_fuzzed_document_is_the_one_the_server_serves(target: Target) -> None:
+    # Generated from create_app().openapi() at collection (schemathesis's lazy fixture
+    # loading does not work under this pytest); the server must serve the same.
+    assert httpx.get(f"{target.server.url}/openapi.json", timeout=30).json() == DOCUMENT
