@@ -234,6 +234,25 @@ def orientation(base: Any) -> float:
     return 1.0 if det > 0 else -1.0
 
 
+def conditioning_dict(forward: Any, inverse: Any) -> dict[str, Any]:
+    """The ``conditioning`` of a forward–inverse pair: each a ``Conditioning`` (a
+    polynomial), a dict already (a radial fit's diagnostics) or None."""
+    return {
+        name: cond.to_dict() if hasattr(cond, "to_dict") else cond
+        for name, cond in (("forward", forward), ("inverse", inverse))
+    }
+
+
+def model_header(model: CalibrationModel, domain_margin: float) -> dict[str, Any]:
+    """The fields every fitted model's document starts with."""
+    return {
+        "method": model.method,
+        "lattice": model.lattice.to_dict(),
+        "inverse_mode": model.inverse_mode,
+        "domain_margin": domain_margin,
+    }
+
+
 def outline_margin(
     lattice: Lattice, valid: BoolArray, ideal: FloatArray, fitted: FloatArray
 ) -> float:

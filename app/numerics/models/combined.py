@@ -25,7 +25,9 @@ from .base import (
     CalibrationModel,
     FloatArray,
     TransformResult,
+    conditioning_dict,
     freeze,
+    model_header,
     newton_poly,
     orientation,
     outline_margin,
@@ -153,20 +155,11 @@ class CombinedModel(CalibrationModel):
 
     @property
     def conditioning(self) -> dict[str, Any]:
-        return {
-            name: cond.to_dict() if isinstance(cond, Conditioning) else cond
-            for name, cond in (
-                ("forward", self.forward_conditioning),
-                ("inverse", self.inverse_conditioning),
-            )
-        }
+        return conditioning_dict(self.forward_conditioning, self.inverse_conditioning)
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "method": self.method,
-            "lattice": self.lattice.to_dict(),
-            "inverse_mode": self.inverse_mode,
-            "domain_margin": self.domain_margin,
+            **model_header(self, self.domain_margin),
             "base": self.base_kind,
             "residual_interpolant": self.interpolant,
             "forward": self.forward_base.to_dict(),

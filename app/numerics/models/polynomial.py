@@ -13,7 +13,9 @@ from .base import (
     CalibrationModel,
     FloatArray,
     TransformResult,
+    conditioning_dict,
     freeze,
+    model_header,
     newton_poly,
     orientation,
     outline_margin,
@@ -50,20 +52,11 @@ class PolynomialPair:
 
     @property
     def conditioning(self) -> dict[str, Any]:
-        return {
-            name: None if cond is None else cond.to_dict()
-            for name, cond in (
-                ("forward", self.forward_conditioning),
-                ("inverse", self.inverse_conditioning),
-            )
-        }
+        return conditioning_dict(self.forward_conditioning, self.inverse_conditioning)
 
     def _pair_dict(self) -> dict[str, Any]:
         return {
-            "method": self.method,
-            "lattice": self.lattice.to_dict(),
-            "inverse_mode": self.inverse_mode,
-            "domain_margin": self.domain_margin,
+            **model_header(self, self.domain_margin),  # type: ignore[arg-type]
             "forward": self.forward_poly.to_dict(),
             "inverse": self.inverse_poly.to_dict(),
         }

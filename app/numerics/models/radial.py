@@ -46,6 +46,7 @@ from .base import (
     FloatArray,
     TransformResult,
     freeze,
+    model_header,
     outline_margin,
 )
 
@@ -517,10 +518,7 @@ class RadialModel(CalibrationModel):
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "method": self.method,
-            "lattice": self.lattice.to_dict(),
-            "inverse_mode": self.inverse_mode,
-            "domain_margin": self.domain_margin,
+            **model_header(self, self.domain_margin),
             "forward": self.forward_map.to_dict(),
             "inverse": self.inverse_map.to_dict(),
         }
