@@ -169,7 +169,10 @@ def _fit(
             data = cleaned
             model = fit_model(data, params)
             fit_time += time.perf_counter() - t0
-            cv = cross_validate(data, params)
+            try:
+                cv = cross_validate(data, params)
+            except CalibrationError as exc:
+                cv = exc
     if isinstance(cv, CrossValidation):
         noise, source = reading_noise(measurement, data, _own_residuals(model, data))
         model = model.with_uncertainty(uncertainty_of(model, data, params, cv, noise, source))
@@ -191,9 +194,11 @@ def _fit(
     report["outlier_test"] = {
         "mode": params.outliers,
         "false_alarm_rate": ALPHA,
-        "rule": "held-out residual standardised by 1.4826·MAD per coordinate; a node is "
-        "misplaced when P(χ²(2) > t) < false_alarm_rate / nodes, worst first, retested "
-        "without it",
+        "rule": "held-out residuals of a parametric reference (the calibration's own poly "
+        "or radial model, else the highest polynomial ≤ 5 the plate supports), less their "
+        "smooth trend, times √(1 − leverage), standardised per coordinate by the larger of "
+        "1.4826·MAD and the RMS without the largest 2 %; a node is misplaced when "
+        "P(χ²(2) > t) < false_alarm_rate / nodes, worst first, retested without it",
     }
     report["nodes"]["outlier"] = _outlier_mask(report, outliers)
     if model.uncertainty is not None:
