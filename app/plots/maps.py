@@ -365,6 +365,43 @@ def distortion(report: Mapping[str, Any]) -> Figure:
 # --------------------------------------------------------------------------- surface
 
 
+def _peak_scale_legend(
+    fig: Figure,
+    ax: Axes,
+    mesh: Any,
+    geom: Geometry,
+    at: tuple[int, int] | None,
+    largest: float,
+    handles: list[Any],
+    scale_label: str,
+) -> None:
+    """A magnitude map's finish: its peak marked, its colour bar, the legend below."""
+    if at is not None:
+        (peak,) = ax.plot(
+            [geom.x[at[1]]],
+            [geom.y[at[0]]],
+            ls="none",
+            marker="+",
+            ms=10,
+            mew=1.6,
+            color=HIGHLIGHT,
+            zorder=4,
+            label=f"max {fmt_um(largest)}",
+        )
+        handles.append(peak)
+    cbar = fig.colorbar(mesh, ax=ax, shrink=0.85, pad=0.02)
+    cbar.set_label(scale_label, fontsize=10)
+    cbar.ax.tick_params(labelsize=9)
+    if handles:
+        fig.legend(
+            handles=handles,
+            loc="outside lower center",
+            ncols=len(handles),
+            fontsize=8.5,
+            frameon=False,
+        )
+
+
 def surface(report: Mapping[str, Any]) -> Figure:
     geom = geometry(section(report, "plate", "report"))
     dist = section(report, "distortion", "report")
@@ -430,30 +467,7 @@ def surface(report: Mapping[str, Any]) -> Figure:
         handles.append(marker)
     if magnitude.mask.any():
         handles.append(Patch(fc="0.93", ec="0.7", hatch="///", label="no value"))
-    if at is not None:
-        (peak,) = ax.plot(
-            [geom.x[at[1]]],
-            [geom.y[at[0]]],
-            ls="none",
-            marker="+",
-            ms=10,
-            mew=1.6,
-            color=HIGHLIGHT,
-            zorder=4,
-            label=f"max {fmt_um(largest)}",
-        )
-        handles.append(peak)
-    cbar = fig.colorbar(mesh, ax=ax, shrink=0.85, pad=0.02)
-    cbar.set_label("|distortion| (µm)", fontsize=10)
-    cbar.ax.tick_params(labelsize=9)
-    if handles:
-        fig.legend(
-            handles=handles,
-            loc="outside lower center",
-            ncols=len(handles),
-            fontsize=8.5,
-            frameon=False,
-        )
+    _peak_scale_legend(fig, ax, mesh, geom, at, largest, handles, "|distortion| (µm)")
 
     reference = dist.get("reference")
     title = "Distortion magnitude"
@@ -585,30 +599,7 @@ def uncertainty(report: Mapping[str, Any]) -> Figure:
         handles.append(marker)
     if magnitude.mask.any():
         handles.append(Patch(fc="0.93", ec="0.7", label="no value"))
-    if at is not None:
-        (peak,) = ax.plot(
-            [geom.x[at[1]]],
-            [geom.y[at[0]]],
-            ls="none",
-            marker="+",
-            ms=10,
-            mew=1.6,
-            color=HIGHLIGHT,
-            zorder=4,
-            label=f"max {fmt_um(largest)}",
-        )
-        handles.append(peak)
-    cbar = fig.colorbar(mesh, ax=ax, shrink=0.85, pad=0.02)
-    cbar.set_label("√(u_x² + u_y²) (µm, 1σ)", fontsize=10)
-    cbar.ax.tick_params(labelsize=9)
-    if handles:
-        fig.legend(
-            handles=handles,
-            loc="outside lower center",
-            ncols=len(handles),
-            fontsize=8.5,
-            frameon=False,
-        )
+    _peak_scale_legend(fig, ax, mesh, geom, at, largest, handles, "√(u_x² + u_y²) (µm, 1σ)")
 
     forward = (report.get("uncertainty") or {}).get("forward") or {}
     parts = [method_label(report)]
