@@ -30,6 +30,7 @@ from app.devices.router import router as devices_router
 from app.grids.router import router as grids_router
 from app.numerics import kernels
 from app.ops.bench import router as bench_router
+from app.ops.docs import docs_router
 from app.ops.router import router as ops_router
 from app.transforms_api import router as transforms
 from app.transforms_api.cache import ModelCache, ResolverCache
@@ -98,6 +99,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=DESCRIPTION,
         lifespan=lifespan,
         generate_unique_id_function=operation_id,
+        # Served by app.ops.docs from local files: FastAPI's own pages need a CDN.
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.key_cache = KeyCache(settings.active_cache_seconds)
@@ -119,6 +123,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     from app.ui.router import router as ui_router  # the history browser, /ui (issue 4)
 
     app.include_router(ui_router)
+    app.include_router(docs_router(app))
     if settings.bench_endpoints:
         app.include_router(bench_router)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
