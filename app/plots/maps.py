@@ -9,7 +9,8 @@ step long; the factor is in the subtitle and a reference arrow states a length.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -55,6 +56,70 @@ SQUARE_AXES_IN = 4.9
 DECORATION_IN = 1.5
 TITLE_SIZE = 12
 SUBTITLE_SIZE = 9
+
+
+@dataclass(frozen=True)
+class VectorScale:
+    """One arrow scale for several vector maps (the compare page's two versions): the
+    magnification and the reference arrow that fit the largest vector of them all."""
+
+    magnification: float
+    largest_um: float
+    #: Said in the subtitle after the factor, e.g. "one scale for v2 and v3".
+    note: str = ""
+
+
+def distortion_vectors(report: Mapping[str, Any]) -> tuple[Geometry, FloatArray, FloatArray]:
+    """The plate and the distortion vectors (µm) a distortion map draws."""
+    geom = geometry(section(report, "plate", "report"))
+    dist = section(report, "distortion", "report")
+    dx = grid(section(dist, "x", "report.distortion"), geom.shape, "report.distortion.x")
+    dy = grid(section(dist, "y", "report.distortion"), geom.shape, "report.distortion.y")
+    return geom, dx, dy
+
+
+def residual_vectors(report: Mapping[str, Any]) -> tuple[Geometry, FloatArray, FloatArray]:
+    """The plate and the forward residual vectors (µm) a residual map draws."""
+    geom = geometry(section(report, "plate", "report"))
+    res = section(section(report, "forward", "report"), "residuals", "report.forward")
+    rx = grid(
+        section(res, "x", "report.forward.residuals"), geom.shape, "report.forward.residuals.x"
+    )
+    ry = grid(
+        section(res, "y", "report.forward.residuals"), geom.shape, "report.forward.residuals.y"
+    )
+    return geom, rx, ry
+
+
+VECTORS = {"distortion": distortion_vectors, "residuals": residual_vectors}
+
+
+def shared_scale(kind: str, reports: Sequence[Mapping[str, Any]], note: str = "") -> VectorScale:
+    """The arrow scale that fits every report's ``kind`` map: the smallest of their own
+    magnifications (so the map with the largest vectors, relative to its plate step,
+    decides) and a reference arrow for the largest vector of all."""
+    if kind not in VECTORS:
+        raise ValueError(f"no vector map {kind!r}; vector maps: {', '.join(VECTORS)}")
+    mags, largest = [], 0.0
+    for report in reports:
+        geom, vx, vy = VECTORS[kind](report)
+        mags.append(magnification(vx, vy, geom.step * geom.stride))
+        largest = max(largest, _largest(vx, vy)[0])
+    return VectorScale(min(mags, default=1.0), largest, note)
+
+
+def _scale_of(
+    scale: VectorScale | None, geom: Geometry, vx: FloatArray, vy: FloatArray
+) -> tuple[float, float]:
+    """Magnification and reference-arrow length: the shared ones, else the map's own."""
+    if scale is not None:
+        return scale.magnification, scale.largest_um
+    return magnification(vx, vy, geom.step * geom.stride), _largest(vx, vy)[0]
+
+
+def _factor(mag: float, scale: VectorScale | None) -> str:
+    text = f"vectors {fmt_factor(mag)}"
+    return f"{text} ({scale.note})" if scale is not None and scale.note else text
 
 
 def _figsize(xlim: tuple[float, float], ylim: tuple[float, float]) -> tuple[float, float]:
@@ -285,17 +350,15 @@ def _largest(vx: FloatArray, vy: FloatArray) -> tuple[float, tuple[int, int] | N
 # --------------------------------------------------------------------------- distortion
 
 
-def distortion(report: Mapping[str, Any]) -> Figure:
-    geom = geometry(section(report, "plate", "report"))
+def distortion(report: Mapping[str, Any], scale: VectorScale | None = None) -> Figure:
+    geom, dx, dy = distortion_vectors(report)
     dist = section(report, "distortion", "report")
-    dx = grid(section(dist, "x", "report.distortion"), geom.shape, "report.distortion.x")
-    dy = grid(section(dist, "y", "report.distortion"), geom.shape, "report.distortion.y")
     _, filled = _node_status(report, geom)
     outliers = _outliers(report, geom)
     filled &= ~outliers
     has_value = np.isfinite(dx) & np.isfinite(dy)
 
-    mag = magnification(dx, dy, geom.step * geom.stride)
+    mag, key_um = _scale_of(scale, geom, dx, dy)
     largest, at = _largest(dx, dy)
 
     fig, ax = _vector_figure(geom)
@@ -348,14 +411,14 @@ def distortion(report: Mapping[str, Any]) -> Figure:
         handles.append(marker)
     handles.append(Line2D([], [], color=MEASURED, lw=0.8, alpha=0.5, label="distorted lattice"))
     _legend(fig, handles)
-    if largest > 0:
-        _key(q, largest)
+    if key_um > 0:
+        _key(q, key_um)
 
     reference = dist.get("reference")
     title = "Non-linear distortion"
     if reference:
         title += f" (after the best {reference} map)"
-    parts = [method_label(report), f"vectors {fmt_factor(mag)}", _thinning(geom)]
+    parts = [method_label(report), _factor(mag, scale), _thinning(geom)]
     if at is not None:
         parts.append(f"max {fmt_um(largest)} at row {at[0]}, col {at[1]}")
     _titles(fig, ax, title, parts)
@@ -618,22 +681,15 @@ def uncertainty(report: Mapping[str, Any]) -> Figure:
 # --------------------------------------------------------------------------- residuals
 
 
-def residuals(report: Mapping[str, Any]) -> Figure:
-    geom = geometry(section(report, "plate", "report"))
+def residuals(report: Mapping[str, Any], scale: VectorScale | None = None) -> Figure:
+    geom, rx, ry = residual_vectors(report)
     fwd = section(report, "forward", "report")
-    res = section(fwd, "residuals", "report.forward")
-    rx = grid(
-        section(res, "x", "report.forward.residuals"), geom.shape, "report.forward.residuals.x"
-    )
-    ry = grid(
-        section(res, "y", "report.forward.residuals"), geom.shape, "report.forward.residuals.y"
-    )
     figures = fwd.get("figures") or {}
     has_value = np.isfinite(rx) & np.isfinite(ry)
     _, filled = _node_status(report, geom)
     outliers = _outliers(report, geom)
 
-    mag = magnification(rx, ry, geom.step * geom.stride)
+    mag, key_um = _scale_of(scale, geom, rx, ry)
     largest, at = _largest(rx, ry)
     r_max = float_or_none(figures.get("R_max"))
     r_max_at = node_index(figures.get("R_max_at"), geom, "report.forward.figures.R_max_at")
@@ -686,14 +742,14 @@ def residuals(report: Mapping[str, Any]) -> Figure:
             mfc="none",
             mec=FLAGGED,
             mew=1.6,
-            label=f"drifting during measurement ({int(flagged.sum())})",
+            label=_flagged_label(report, int(flagged.sum())),
         )
         handles.append(marker)
     if r_max_at is not None and r_max is not None:
         handles.append(_highlight(ax, geom, r_max_at, f"R_max = {fmt_um(r_max)}", "R_max node"))
     _legend(fig, handles)
-    if largest > 0:
-        _key(q, largest)
+    if key_um > 0:
+        _key(q, key_um)
 
     parts = [method_label(report)]
     s_r = float_or_none(figures.get("s_R"))
@@ -704,10 +760,23 @@ def residuals(report: Mapping[str, Any]) -> Figure:
     n = figures.get("n")
     if n is not None:
         parts.append(f"n = {n}")
-    parts.append(f"vectors {fmt_factor(mag)}")
+    parts.append(_factor(mag, scale))
     parts.append(_thinning(geom))
     _titles(fig, ax, "Forward residuals at the plate nodes", parts)
     return fig
+
+
+def _flagged_label(report: Mapping[str, Any], count: int) -> str:
+    """The legend of stability-flagged nodes. A flagged node is one whose repetitions
+    look drifting at level p; a plate with about p·tests of them is stable (they are
+    false alarms), so only the plate's verdict may call it drifting."""
+    verdict = (report.get("stability") or {}).get("verdict")
+    label = f"flagged by the stability test ({count})"
+    if verdict == "drifting":
+        return f"{label}; plate drifting"
+    if verdict == "stable":
+        return f"{label}; plate stable"
+    return label
 
 
 def _flagged(report: Mapping[str, Any], geom: Geometry) -> BoolArray | None:

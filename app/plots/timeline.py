@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import matplotlib.dates as mdates
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
@@ -24,6 +26,69 @@ STATUS_STYLE: dict[str, tuple[str, str]] = {
 OTHER_STYLE = ("^", "0.3")
 #: Above this many points the version labels would crowd; the markers remain.
 MAX_LABELLED = 24
+#: The s_R panel's approximate size (pt) and a label's character width and line height
+#: (pt, 7.5 pt DejaVu Sans with a margin), for laying the version labels out before the
+#: figure is drawn.
+PANEL_PT = (450.0, 150.0)
+LABEL_FONT = 7.5
+CHAR_PT, LINE_PT, OFFSET_PT = 5.0, 10.0, 6.0
+
+
+@dataclass
+class VersionLabel:
+    """One label over the s_R panel: the versions it names, where (x, y in the panel's
+    0–1 fractions: the centre of its points and the highest of them)."""
+
+    versions: list[int]
+    xs: list[float]
+    y: float
+
+    @property
+    def x(self) -> float:
+        return (min(self.xs) + max(self.xs)) / 2
+
+    @property
+    def text(self) -> str:
+        """``v3–5, v7``: runs of consecutive versions shortened."""
+        runs: list[list[int]] = []
+        for v in sorted(self.versions):
+            if runs and v == runs[-1][-1] + 1:
+                runs[-1].append(v)
+            else:
+                runs.append([v])
+        return ", ".join(f"v{r[0]}" if len(r) == 1 else f"v{r[0]}–{r[-1]}" for r in runs)
+
+    def box(self) -> tuple[float, float, float, float]:
+        """(x0, y0, x1, y1) in panel fractions, the label set OFFSET_PT above its top point."""
+        half = len(self.text) * CHAR_PT / 2 / PANEL_PT[0]
+        y0 = self.y + OFFSET_PT / PANEL_PT[1]
+        return self.x - half, y0, self.x + half, y0 + LINE_PT / PANEL_PT[1]
+
+
+def _overlap(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def version_labels(points: Sequence[tuple[float, float, int]]) -> list[VersionLabel]:
+    """Labels for (x, y, version) points in panel fractions that do not pile up: a point
+    whose label would overlap another's (a plate fitted again, calibrations days apart)
+    joins that label, which then names both and sits over the higher point."""
+    labels: list[VersionLabel] = []
+    for x, y, version in sorted(points):
+        new = VersionLabel([version], [x], y)
+        merged = True
+        while merged:
+            merged = False
+            for other in labels:
+                if _overlap(new.box(), other.box()):
+                    labels.remove(other)
+                    new = VersionLabel(
+                        other.versions + new.versions, other.xs + new.xs, max(other.y, new.y)
+                    )
+                    merged = True
+                    break
+        labels.append(new)
+    return labels
 
 
 def _when(point: Mapping[str, Any], k: int) -> datetime:
@@ -39,6 +104,39 @@ def _when(point: Mapping[str, Any], k: int) -> datetime:
     if when.tzinfo is not None:
         when = when.astimezone(UTC).replace(tzinfo=None)
     return when
+
+
+def _xlim(dates: Sequence[datetime]) -> tuple[datetime, datetime]:
+    lo, hi = min(dates), max(dates)
+    # A lone calibration gets a month around it, not an axis of hours.
+    pad = (hi - lo) * 0.06 if hi > lo else timedelta(days=15)
+    pad = max(pad, timedelta(hours=12))
+    return lo - pad, hi + pad
+
+
+def _label_versions(
+    ax: Axes, rows: Sequence[tuple[Any, ...]], lo: datetime, hi: datetime, top: float
+) -> None:
+    span = (hi - lo).total_seconds()
+    points = [
+        ((d - lo).total_seconds() / span, s / top, int(version))
+        for d, version, s, _, _ in rows
+        if s is not None and version is not None
+    ]
+    if len(points) > MAX_LABELLED:
+        return
+    for label in version_labels(points):
+        ax.annotate(
+            label.text,
+            (label.x, label.y),
+            xycoords="axes fraction",
+            xytext=(0, OFFSET_PT),
+            textcoords="offset points",
+            ha="center",
+            va="bottom",
+            fontsize=LABEL_FONT,
+            color="0.3",
+        )
 
 
 def timeline(points: Sequence[Mapping[str, Any]]) -> Figure:
@@ -108,22 +206,10 @@ def timeline(points: Sequence[Mapping[str, Any]]) -> Figure:
             [d], [s], ls="none", marker=marker, color=color, ms=7, mec="white", mew=0.7, zorder=3
         )
         statuses.setdefault(status)
-    if len(rows) <= MAX_LABELLED:
-        for k, (d, version, s, _, _) in enumerate(rows):
-            if s is None or version is None:
-                continue
-            # Alternate above and below so that neighbours' labels do not collide.
-            dy = 8 if k % 2 == 0 else -14
-            ax_s.annotate(
-                f"v{version}",
-                (d, s),
-                xytext=(0, dy),
-                textcoords="offset points",
-                ha="center",
-                fontsize=7.5,
-                color="0.3",
-            )
-    ax_s.set_ylim(bottom=0, top=max((s for _, s in s_pairs), default=1.0) * 1.3)
+    top = max((s for _, s in s_pairs), default=1.0) * 1.3
+    ax_s.set_ylim(bottom=0, top=top)
+    lo, hi = _xlim(dates)
+    _label_versions(ax_s, rows, lo, hi, top)
 
     d_pairs = [(d, v) for d, _, _, v, _ in rows if v is not None]
     if d_pairs:
@@ -142,12 +228,8 @@ def timeline(points: Sequence[Mapping[str, Any]]) -> Figure:
         )
         ax_d.set_ylim(0, 1)
 
-    lo, hi = min(dates), max(dates)
-    # A lone calibration gets a month around it, not an axis of hours.
-    pad = (hi - lo) * 0.06 if hi > lo else timedelta(days=15)
-    pad = max(pad, timedelta(hours=12))
     for ax in (ax_s, ax_d):
-        ax.set_xlim(lo - pad, hi + pad)
+        ax.set_xlim(lo, hi)
         locator = mdates.AutoDateLocator(minticks=3, maxticks=8)
         ax.xaxis.set_major_locator(locator)
         ax.xaxis.set_major_formatter(mdates.ConciseDateFormatter(locator))

@@ -274,7 +274,7 @@ def test_residuals_highlight_r_max_and_flagged_nodes(report):
     ring = lines["R_max node"]
     r, c = figures["R_max_at"]
     assert (ring.get_xdata()[0], ring.get_ydata()[0]) == (x[c], x[r])
-    flagged = lines[f"drifting during measurement ({len(FLAGGED)})"]
+    flagged = lines[f"flagged by the stability test ({len(FLAGGED)})"]
     assert sorted(zip(flagged.get_xdata(), flagged.get_ydata(), strict=True)) == sorted(
         (x[c], x[r]) for r, c in FLAGGED
     )
@@ -285,7 +285,24 @@ def test_residuals_highlight_r_max_and_flagged_nodes(report):
 
 def test_residuals_without_stability_have_no_flag_marker(report_factory):
     fig = maps.residuals(report_factory(stability=False))
-    assert not [ln for ln in fig.axes[0].get_lines() if "drifting" in ln.get_label()]
+    assert not [ln for ln in fig.axes[0].get_lines() if "flagged" in ln.get_label()]
+
+
+@pytest.mark.parametrize(
+    ("verdict", "label"),
+    [
+        ("stable", f"flagged by the stability test ({len(FLAGGED)}); plate stable"),
+        ("drifting", f"flagged by the stability test ({len(FLAGGED)}); plate drifting"),
+        ("not_tested", f"flagged by the stability test ({len(FLAGGED)})"),
+    ],
+)
+def test_flagged_nodes_call_the_plate_drifting_only_on_its_verdict(report, verdict, label):
+    """Flagged nodes on a stable plate are the test's false alarms, not drift."""
+    stable = {**report, "stability": {**report["stability"], "verdict": verdict}}
+    labels = [ln.get_label() for ln in maps.residuals(stable).axes[0].get_lines()]
+    assert label in labels
+    if verdict != "drifting":
+        assert not [text for text in labels if "drifting" in text], labels
 
 
 def test_histogram_panels(report, report_factory):
@@ -343,6 +360,44 @@ def test_timeline_renders_empty_single_and_long_histories(n):
         # Version labels only while they fit.
         assert sum(t.startswith("v") for t in texts) == (n if n <= 24 else 0)
     check_svg(render_timeline(many_points(n)), SIZES["timeline"])
+
+
+def refit_history() -> list[dict[str, Any]]:
+    """Plates fitted again (same valid_from) and a calibration a day later: the piles."""
+    spec = [
+        (1, "2025-01-10", 1.2, "superseded"),
+        (2, "2025-02-10", 1.1, "superseded"),
+        (3, "2025-02-10", 1.15, "active"),
+        (4, "2025-02-10", 1.12, "candidate"),
+        (5, "2025-02-11", 2.5, "rejected"),
+        (6, "2025-03-10", 1.3, "candidate"),
+        (7, "2025-03-11", 1.31, "candidate"),
+        (9, "2025-03-11", 1.29, "candidate"),
+    ]
+    return [
+        {"version": v, "valid_from": f"{d}T09:00:00Z", "s_R": s, "status": st}
+        for v, d, s, st in spec
+    ]
+
+
+def test_timeline_labels_of_close_versions_merge_instead_of_piling_up():
+    fig = timeline.timeline(refit_history())
+    labels = [t.get_text() for t in fig.axes[0].texts]
+    assert labels == ["v1", "v2–4", "v5", "v6–7, v9"]
+    _, problems = text_problems(fig)
+    assert problems == []
+
+
+def test_version_labels_name_every_version_once_and_never_overlap():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        n = int(rng.integers(1, 25))
+        xs, ys = rng.uniform(0.05, 0.95, n), rng.uniform(0, 0.77, n)
+        points = [(float(x), float(y), v + 1) for v, (x, y) in enumerate(zip(xs, ys, strict=True))]
+        labels = timeline.version_labels(points)
+        assert sorted(v for lab in labels for v in lab.versions) == list(range(1, n + 1))
+        for a, b in itertools.combinations(labels, 2):
+            assert not timeline._overlap(a.box(), b.box()), (a.text, b.text)
 
 
 def test_drift_map(drift, report):

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from matplotlib.quiver import Quiver, QuiverKey
 from numpy.testing import assert_allclose
 
-from app.plots import magnification
+from app.plots import magnification, maps
 from app.plots._base import join_wrapped, key_length, nice_floor
+from tests.plots.conftest import make_report
 
 
 @pytest.mark.parametrize(
@@ -75,3 +77,52 @@ def test_join_wrapped_breaks_between_parts():
         "polynomial, degree 5 · s_R = 1.75 µm\nR_max = 5.70 µm at row 3, col 11"
     )
     assert join_wrapped(parts, width=200).count("\n") == 0
+
+
+def _arrows(fig):
+    """The map's vector quiver (the first) and its reference arrow's length in µm."""
+    ax = fig.axes[0]
+    quiver = next(c for c in ax.collections if isinstance(c, Quiver))
+    key = next(a for a in ax.get_children() if isinstance(a, QuiverKey))
+    return quiver.scale, key.U
+
+
+@pytest.mark.parametrize(
+    ("kind", "build", "vectors"),
+    [
+        ("distortion", maps.distortion, maps.distortion_vectors),
+        ("residuals", maps.residuals, maps.residual_vectors),
+    ],
+)
+def test_a_shared_scale_draws_both_maps_at_the_larger_maps_factor(kind, build, vectors):
+    small = make_report(k_barrel=-8.0 / 99.0**3, seed=1)
+    large = make_report(k_barrel=-40.0 / 99.0**3, seed=2)
+    own = []
+    largest = 0.0
+    for report in (small, large):
+        geom, vx, vy = vectors(report)
+        own.append(magnification(vx, vy, geom.step * geom.stride))
+        largest = max(largest, float(np.nanmax(np.hypot(vx, vy))))
+    scale = maps.shared_scale(kind, [small, large], note="one scale for v1 and v2")
+    assert scale.magnification == min(own)
+    assert scale.largest_um == pytest.approx(largest)
+    for report in (small, large):
+        fig = build(report, scale)
+        quiver_scale, key_um = _arrows(fig)
+        # quiver's scale is µm per mm of arrow: 1000 / magnification for both maps
+        assert quiver_scale == pytest.approx(1000.0 / min(own))
+        assert key_um == key_length(largest)
+        assert f"vectors ×{min(own):.10g} (one scale for v1 and v2)" in fig.axes[0].get_title()
+
+
+def test_distortion_maps_of_different_sizes_differ_without_a_shared_scale():
+    """The case the shared scale exists for: each map alone is magnified to its own size."""
+    small = make_report(k_barrel=-8.0 / 99.0**3)
+    large = make_report(k_barrel=-40.0 / 99.0**3)
+    alone = [_arrows(maps.distortion(r))[0] for r in (small, large)]
+    assert alone[0] < alone[1]
+
+
+def test_shared_scale_names_the_vector_maps():
+    with pytest.raises(ValueError, match="no vector map 'surface'; vector maps: distortion"):
+        maps.shared_scale("surface", [make_report()])
