@@ -181,11 +181,7 @@ def _refit(data: NodeData, params: FitParams) -> CrossValidation:
     inv = np.full_like(U, np.nan)
     for f in range(int(folds.max()) + 1):
         idx = np.flatnonzero(folds == f)
-        measured = np.array(data.measured)
-        weights = np.array(data.weights)
-        measured[rows[idx], cols[idx]] = np.nan
-        weights[rows[idx], cols[idx]] = 0.0
-        model: CalibrationModel = fit_model(NodeData(data.lattice, measured, weights), params)
+        model: CalibrationModel = fit_model(data.without(rows[idx], cols[idx]), params)
         fwd[idx] = (X[idx] - model.forward(U[idx]).points) * UM_PER_MM
         inv[idx] = U[idx] - model.inverse(X[idx]).points
     return CrossValidation(fwd, inv, rows, cols, "refit", data.shape)

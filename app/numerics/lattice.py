@@ -96,16 +96,31 @@ class NodeData:
     """What a fit sees: node positions, measured means and weights on a lattice.
 
     ``measured`` is (rows, cols, 2) in device units, NaN where missing; ``weights``
-    (rows, cols) is 0 where missing.
+    (rows, cols) is 0 where missing. ``noise``: (2,) variance of a node mean per
+    coordinate, device units², where the plate's repetitions tell it (None otherwise).
     """
 
     lattice: Lattice
     measured: FloatArray
     weights: FloatArray
+    noise: FloatArray | None = None
 
     @classmethod
     def of_measurement(cls, m: Measurement, weights: str = "uniform") -> NodeData:
-        return cls(Lattice.of_plate(m.plate), np.array(m.mean), m.weights(weights))  # type: ignore[arg-type]
+        return cls(
+            Lattice.of_plate(m.plate),
+            np.array(m.mean),
+            m.weights(weights),  # type: ignore[arg-type]
+            repetition_noise(m),
+        )
+
+    def without(self, rows: NDArray[np.int64], cols: NDArray[np.int64]) -> NodeData:
+        """The same data with the nodes (rows[i], cols[i]) left out (missing)."""
+        measured = np.array(self.measured)
+        weights = np.array(self.weights)
+        measured[rows, cols] = np.nan
+        weights[rows, cols] = 0.0
+        return NodeData(self.lattice, measured, weights, self.noise)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -143,6 +158,22 @@ class NodeData:
                 sub,
                 self.measured[::row_step, ::col_step].copy(),
                 self.weights[::row_step, ::col_step].copy(),
+                self.noise,
             ),
             kept,
         )
+
+
+#: Nodes read at least twice needed before the repetitions' scatter is trusted.
+MIN_REPEATED_NODES = 3
+
+
+def repetition_noise(m: Measurement) -> FloatArray | None:
+    """(2,) variance of a node mean per coordinate, pooled over the nodes read at
+    least twice (each node's sample variance over its count); None for a plate read
+    once, or with too few repeated nodes to tell."""
+    repeated = (m.counts >= 2) & np.isfinite(m.mean).all(axis=-1)
+    if m.repetitions < 2 or int(repeated.sum()) < MIN_REPEATED_NODES:
+        return None
+    var = m.variance[repeated] / m.counts[repeated][:, None]
+    return np.asarray(np.mean(var, axis=0), dtype=np.float64)

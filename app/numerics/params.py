@@ -52,7 +52,8 @@ class FitParams:
     tangential: bool = True
     #: The combined method's stage 1 (``poly`` of ``degree``, or ``radial``) and its
     #: residual map (``bilinear`` every ``residual_step`` nodes as in the 1986 method,
-    #: or ``spline``: a smoothing spline at every node, smoothing chosen by GCV).
+    #: or ``spline``: a smoothing spline at every node, smoothing chosen by the unbiased
+    #: risk estimate with the repetitions' noise, or by GCV on a plate read once).
     combined_base: CombinedBase = "poly"
     residual_interpolant: ResidualInterpolant = "bilinear"
     #: Misplaced crosses: ``reject`` (left out of the fit and listed), ``flag`` (listed,

@@ -10,7 +10,7 @@ from app.numerics.errors import EstimationError, ParameterError
 from app.numerics.lattice import NodeData
 from app.numerics.methods import fit_model
 from app.numerics.models import fit_radial_map
-from app.numerics.models.residual import GridSmoother, spline_table
+from app.numerics.models.residual import GCV_LAMBDAS, GridSmoother, spline_table
 from app.numerics.params import FitParams
 from app.numerics.plate import Measurement, Plate
 from app.numerics.serialize import dump_model, load_model
@@ -158,6 +158,68 @@ def test_gcv_smooths_noise_away_and_keeps_a_signal() -> None:
     assert noise_only["edf"] < 10  # nearly the bilinear null space
     assert with_signal["edf"] > 100
     assert np.sqrt(np.mean((z - signal) ** 2)) < 0.07  # below the 0.1 noise
+
+
+def test_a_known_noise_chooses_lambda_by_the_unbiased_risk() -> None:
+    """With σ² known, λ minimises RSS/n − σ² + 2σ² tr H/n, computed here with the
+    smoother as an explicit matrix (I + λP)⁻¹."""
+    rng = np.random.default_rng(8)
+    i, j = np.meshgrid(np.arange(9), np.arange(11), indexing="ij")
+    y = 2.0 * np.sin(2.0 * np.pi * (0.9 * i + 0.35 * j) / 2.6) + rng.normal(0, 0.5, (9, 11))
+    valid = np.ones((9, 11), bool)
+    smoother = GridSmoother(9, 11)
+    z, info = smoother.smooth(y, valid, noise_var=0.25)
+    P = np.kron(smoother.Py, np.eye(11)) + np.kron(np.eye(9), smoother.Px)
+    risks = []
+    for lam in GCV_LAMBDAS:
+        H = np.linalg.inv(np.eye(99) + lam * P)
+        rss = float(np.sum((y.ravel() - H @ y.ravel()) ** 2))
+        risks.append(rss / 99 - 0.25 + 2 * 0.25 * np.trace(H) / 99)
+    k = int(np.argmin(risks))
+    assert info["rule"] == "risk" and info["lambda"] == GCV_LAMBDAS[k]
+    assert_allclose(info["risk"], risks[k], rtol=1e-9)
+    H = np.linalg.inv(np.eye(99) + GCV_LAMBDAS[k] * P)
+    assert_allclose(z.ravel(), H @ y.ravel(), atol=1e-9)
+    assert smoother.smooth(y, valid)[1]["rule"] == "gcv"  # without the noise
+
+
+def test_repetitions_give_the_noise_of_the_node_means() -> None:
+    plate = Plate(6, 7, 10.0, 10.0)
+    sim = simulate_plate(plate, repetitions=4, noise_um=1.0, seed=2)
+    samples = np.array(sim.measurement.samples)
+    samples[1:, 2, 3] = np.nan  # read once: no scatter of its own
+    samples[:, 0, 0] = np.nan  # never read
+    data = NodeData.of_measurement(Measurement(plate, samples))
+    keep = np.isfinite(samples).all(axis=-1).sum(axis=0) >= 2
+    expected = [np.mean(np.var(samples[:, keep, o], axis=0, ddof=1) / 4.0) for o in range(2)]
+    assert_allclose(data.noise, expected, rtol=1e-12)
+    single = NodeData.of_measurement(Measurement(plate, samples[:1]))
+    assert single.noise is None
+
+
+def test_repeated_plates_keep_ripples_that_gcv_smooths_away() -> None:
+    """Film scanner on 9 × 9 nodes, ripples 2.5 and 3.5 steps long, read 5 times: the
+    repetitions' noise picks the smoothing, and the residual map keeps the ripples."""
+    plate = Plate(9, 9, 20.0, 20.0)
+    device = SimulatedDevice.film_scanner(plate)
+    sim = simulate_plate(plate, device, repetitions=5, noise_um=1.0, seed=14)
+    params = FitParams.resolve(
+        overrides={"method": "combined", "degree": 3, "residual_interpolant": "spline"}
+    )
+    xy = points_on_plate(plate, 20_000, seed=1)
+    uv = device.distort(xy)
+
+    def true_error(data: NodeData) -> tuple[float, str]:
+        model = fit_model(data, params)
+        err = np.hypot(*(model.forward(uv).points - xy).T) * 1e3
+        return float(np.sqrt(np.mean(err**2))), model.forward_table.smoothing["x"]["rule"]
+
+    data = NodeData.of_measurement(sim.measurement)
+    with_noise, rule = true_error(data)
+    without, gcv = true_error(NodeData(data.lattice, data.measured, data.weights))
+    assert (rule, gcv) == ("risk", "gcv")
+    assert with_noise < 0.6 * without  # measured 0.83 µm against 1.71 µm
+    assert with_noise < 1.0
 
 
 def test_missing_nodes_are_solved_exactly() -> None:

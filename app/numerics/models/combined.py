@@ -202,6 +202,25 @@ def _fit_base(
     return (fp.poly, fp.conditioning), (ip.poly, ip.conditioning)
 
 
+def _residual_noise(
+    data: NodeData, forward: BaseMap, U: FloatArray
+) -> tuple[FloatArray | None, FloatArray | None]:
+    """(2,) noise variances of the forward (plate units) and inverse (device units)
+    residuals, where the repetitions tell the node means' noise; (None, None) else.
+
+    The inverse residuals carry the readings' noise as it is; the forward ones carry
+    it through the base map, linearised at the plate's centre (J σ² Jᵀ, diagonal).
+    """
+    if data.noise is None:
+        return None, None
+    centre = 0.5 * (U.min(axis=0) + U.max(axis=0))
+    h = 1e-3 * float(np.ptp(U, axis=0).max() or 1.0)
+    probe = centre + np.array([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
+    out = forward(probe)
+    jac = np.stack([(out[0] - out[1]) / (2 * h), (out[2] - out[3]) / (2 * h)], axis=1)
+    return np.asarray((jac**2) @ data.noise, dtype=np.float64), np.asarray(data.noise)
+
+
 def fit_combined(
     data: NodeData,
     degree: int,
@@ -227,8 +246,9 @@ def fit_combined(
     ftab: ResidualMap
     itab: ResidualMap
     if interpolant == "spline":
-        ftab = spline_table(data.lattice, valid, fres)
-        itab = spline_table(data.lattice, valid, ires)
+        fnoise, inoise = _residual_noise(data, fwd, U)
+        ftab = spline_table(data.lattice, valid, fres, fnoise)
+        itab = spline_table(data.lattice, valid, ires, inoise)
     else:
         k = min(residual_step, max(data.lattice.rows, data.lattice.cols) - 1)
         ftab = build_residual_table(data.lattice, valid, fres, data.weights, k, residual_values)

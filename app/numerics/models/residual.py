@@ -318,8 +318,9 @@ class GridSmoother:
             rz = rz_new
         return z
 
-    def _gcv_lambda(self, y: FloatArray, valid: BoolArray) -> tuple[float, float, float]:
-        """(λ, GCV, effective degrees of freedom) minimising GCV over the measured nodes.
+    def _rss_edf(self, y: FloatArray, valid: BoolArray) -> tuple[FloatArray, FloatArray, int]:
+        """Residual sum of squares over the measured nodes and effective degrees of
+        freedom for every λ of :data:`GCV_LAMBDAS`, and the number of measured nodes.
 
         Missing nodes are filled first by the membrane (the harmonic mean of their
         neighbours, independent of λ), which keeps every λ one product in the
@@ -327,14 +328,17 @@ class GridSmoother:
         """
         coeffs = self.Vy.T @ y @ self.Vx
         n = int(valid.sum())
-        share = n / valid.size
         gains = 1.0 / (1.0 + GCV_LAMBDAS[:, None, None] * self.penalty[None])  # (L, r, c)
         if valid.all():
             rss = np.sum(((1.0 - gains) * coeffs) ** 2, axis=(1, 2))
         else:
             fitted = self.Vy @ (gains * coeffs) @ self.Vx.T  # every λ at once
             rss = np.sum(np.where(valid, y - fitted, 0.0) ** 2, axis=(1, 2))
-        edf = gains.sum(axis=(1, 2)) * share
+        return rss, gains.sum(axis=(1, 2)) * (n / valid.size), n
+
+    def _gcv_lambda(self, y: FloatArray, valid: BoolArray) -> tuple[float, float, float]:
+        """(λ, GCV, effective degrees of freedom) minimising GCV over the measured nodes."""
+        rss, edf, n = self._rss_edf(y, valid)
         # An interpolating λ (edf → n) has GCV → 0/0: never a choice.
         with np.errstate(divide="ignore", invalid="ignore"):
             scores = np.where(n - edf >= 1.0, n * rss / (n - edf) ** 2, np.inf)
@@ -342,14 +346,38 @@ class GridSmoother:
         best = (float(GCV_LAMBDAS[k]), float(scores[k]), float(edf[k]))
         if not np.isfinite(best[1]):  # too few nodes for any λ to leave a residual
             lam = float(GCV_LAMBDAS[-1])
-            best = (lam, np.inf, float(self._gain(lam).sum()) * share)
+            best = (lam, np.inf, float(self._gain(lam).sum()) * n / valid.size)
         return best
 
-    def smooth(self, y: FloatArray, valid: BoolArray) -> tuple[FloatArray, dict[str, float]]:
-        """Smoothed node values of one output (rows, cols), and the chosen smoothing."""
+    def _ubre_lambda(
+        self, y: FloatArray, valid: BoolArray, noise_var: float
+    ) -> tuple[float, float, float]:
+        """(λ, risk, effective degrees of freedom) minimising the unbiased risk
+        estimate RSS/n − σ² + 2σ² tr H / n (Mallows' C_L) for a known noise σ².
+
+        With the noise known from the plate's repetitions this is the better rule:
+        GCV estimates σ² from the residuals themselves and so smooths away real
+        structure near the lattice's resolution as if it were noise.
+        """
+        rss, edf, n = self._rss_edf(y, valid)
+        risk = rss / n - noise_var + 2.0 * noise_var * edf / n
+        k = int(np.argmin(risk))
+        return float(GCV_LAMBDAS[k]), float(risk[k]), float(edf[k])
+
+    def smooth(
+        self, y: FloatArray, valid: BoolArray, noise_var: float | None = None
+    ) -> tuple[FloatArray, dict[str, Any]]:
+        """Smoothed node values of one output (rows, cols), and the chosen smoothing:
+        λ by the unbiased risk estimate where the node values' noise variance is known,
+        by GCV where it is not."""
         filled = y if valid.all() else harmonic_fill(y, valid)
-        lam, score, edf = self._gcv_lambda(filled, valid)
-        return self._solve(y, valid, lam), {"lambda": lam, "gcv": score, "edf": edf}
+        if noise_var is not None and noise_var > 0 and valid.sum() >= 4:
+            lam, score, edf = self._ubre_lambda(filled, valid, noise_var)
+            info: dict[str, Any] = {"lambda": lam, "rule": "risk", "risk": score, "edf": edf}
+        else:
+            lam, score, edf = self._gcv_lambda(filled, valid)
+            info = {"lambda": lam, "rule": "gcv", "gcv": score, "edf": edf}
+        return self._solve(y, valid, lam), info
 
 
 @lru_cache(maxsize=32)
@@ -376,9 +404,16 @@ def grid_smoother(rows: int, cols: int) -> GridSmoother:
     return GridSmoother(rows, cols)
 
 
-def spline_table(lattice: Lattice, valid: BoolArray, residuals: FloatArray) -> PatchTable:
-    """Smoothing-spline residual map: node values smoothed with λ chosen by GCV (per
-    output), then interpolated between nodes by the bicubic (not-a-knot) spline.
+def spline_table(
+    lattice: Lattice,
+    valid: BoolArray,
+    residuals: FloatArray,
+    noise_var: FloatArray | None = None,
+) -> PatchTable:
+    """Smoothing-spline residual map: node values smoothed with λ chosen per output
+    (by the unbiased risk estimate where ``noise_var``, the (2,) noise variance of the
+    residuals, is known; by GCV otherwise), then interpolated between nodes by the
+    bicubic (not-a-knot) spline.
 
     ``residuals`` (rows, cols, 2), NaN at missing nodes.
     """
@@ -387,7 +422,8 @@ def spline_table(lattice: Lattice, valid: BoolArray, residuals: FloatArray) -> P
     smoothed = np.empty((rows, cols, 2))
     info = {}
     for o, name in enumerate(("x", "y")):
-        smoothed[..., o], info[name] = smoother.smooth(residuals[..., o], valid)
+        var = None if noise_var is None else float(noise_var[o])
+        smoothed[..., o], info[name] = smoother.smooth(residuals[..., o], valid, var)
     return PatchTable(1, coarse_indices(cols, 1), coarse_indices(rows, 1), _bicubic(smoothed), info)
 
 
