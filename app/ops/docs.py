@@ -34,6 +34,14 @@ ASSETS = {
     "redoc.standalone.js": "text/javascript; charset=utf-8",
 }
 FAVICON = "/ui/static/favicon.svg"
+#: Nothing but this service: ReDoc's bundle hard-codes its maker's logo from a CDN (it
+#: hides it when it fails to load), which this keeps the browser from even asking for.
+#: Both pages start their bundle with an inline script, and style inline.
+DOCS_CSP = (
+    "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
+    "img-src 'self' data: blob:; font-src 'self' data:; worker-src 'self' blob:; "
+    "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'self'"
+)
 OAUTH2_REDIRECT = "/docs/oauth2-redirect"
 
 
@@ -43,6 +51,11 @@ def _asset(name: str) -> tuple[bytes, str]:
     return body, f'"{hashlib.sha256(body).hexdigest()[:32]}"'
 
 
+def _local_only(page: HTMLResponse) -> HTMLResponse:
+    page.headers["Content-Security-Policy"] = DOCS_CSP
+    return page
+
+
 def docs_router(app: FastAPI) -> APIRouter:
     """The documentation pages of ``app`` (made with ``docs_url=None, redoc_url=None``)."""
     router = APIRouter(include_in_schema=False)
@@ -50,13 +63,15 @@ def docs_router(app: FastAPI) -> APIRouter:
 
     @router.get("/docs")
     def swagger_ui() -> HTMLResponse:
-        return get_swagger_ui_html(
-            openapi_url=openapi_url,
-            title=f"{app.title} - Swagger UI",
-            swagger_js_url=f"{ASSETS_URL}/swagger-ui-bundle.js",
-            swagger_css_url=f"{ASSETS_URL}/swagger-ui.css",
-            swagger_favicon_url=FAVICON,
-            oauth2_redirect_url=OAUTH2_REDIRECT,
+        return _local_only(
+            get_swagger_ui_html(
+                openapi_url=openapi_url,
+                title=f"{app.title} - Swagger UI",
+                swagger_js_url=f"{ASSETS_URL}/swagger-ui-bundle.js",
+                swagger_css_url=f"{ASSETS_URL}/swagger-ui.css",
+                swagger_favicon_url=FAVICON,
+                oauth2_redirect_url=OAUTH2_REDIRECT,
+            )
         )
 
     @router.get(OAUTH2_REDIRECT)
@@ -65,12 +80,14 @@ def docs_router(app: FastAPI) -> APIRouter:
 
     @router.get("/redoc")
     def redoc() -> HTMLResponse:
-        return get_redoc_html(
-            openapi_url=openapi_url,
-            title=f"{app.title} - ReDoc",
-            redoc_js_url=f"{ASSETS_URL}/redoc.standalone.js",
-            redoc_favicon_url=FAVICON,
-            with_google_fonts=False,
+        return _local_only(
+            get_redoc_html(
+                openapi_url=openapi_url,
+                title=f"{app.title} - ReDoc",
+                redoc_js_url=f"{ASSETS_URL}/redoc.standalone.js",
+                redoc_favicon_url=FAVICON,
+                with_google_fonts=False,
+            )
         )
 
     @router.get(ASSETS_URL + "/{name}")

@@ -37,6 +37,10 @@ def test_documentation_pages_reference_no_other_host(
         assert ref.startswith("/") and not ref.startswith("//"), f"{page} loads {ref}"
     assert "http://" not in r.text and "https://" not in r.text
     assert "'/openapi.json'" in r.text or '"/openapi.json"' in r.text
+    # ReDoc's bundle hard-codes a CDN logo: the policy keeps the browser from asking for it
+    policy = r.headers["content-security-policy"]
+    assert "default-src 'self'" in policy and "img-src 'self' data: blob:" in policy
+    assert "http" not in policy
 
 
 @pytest.mark.parametrize(
