@@ -17,6 +17,8 @@ from sqlalchemy.exc import IntegrityError
 from app.auth import service as auth
 from app.auth.router import router as keys_router
 from app.auth.service import KeyCache
+from app.calibrations.loading import ModelCache
+from app.calibrations.plots import PlotCache
 from app.calibrations.router import router as calibrations_router
 from app.core.config import Settings, get_settings
 from app.core.db import Database
@@ -33,7 +35,7 @@ from app.ops.bench import router as bench_router
 from app.ops.docs import docs_router
 from app.ops.router import router as ops_router
 from app.transforms_api import router as transforms
-from app.transforms_api.cache import ModelCache, ResolverCache
+from app.transforms_api.cache import ResolverCache
 
 log = logging.getLogger("app")
 
@@ -108,7 +110,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.models = ModelCache(settings.model_cache_size)
     app.state.resolver = ResolverCache(settings.active_cache_seconds)
     app.state.revalidator = Revalidator()
-    app.state.plots = {}
+    app.state.plots = PlotCache(settings.plot_cache_size)
     install_error_handlers(app)
     # Routes match in order: the hot transform routes go first.
     app.router.routes[0:0] = transforms.routes

@@ -11,7 +11,7 @@ from alembic import context
 from sqlalchemy import create_engine, pool
 
 from app.core.config import get_settings
-from app.core.models import Base
+from app.models import Base
 
 config = context.config
 target_metadata = Base.metadata

@@ -23,8 +23,8 @@ from sqlalchemy import create_engine, func, select, text
 from sqlalchemy.engine import make_url
 
 from app.core.config import Settings
-from app.core.models import Base
 from app.main import create_app
+from app.models import Base
 from app.numerics.plate import Measurement, Plate
 from app.numerics.simulate import simulate_plate
 

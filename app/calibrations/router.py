@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
 from starlette.concurrency import run_in_threadpool
@@ -8,8 +8,8 @@ from starlette.responses import Response
 
 from app.auth.deps import Admin, Operator, Reader
 from app.auth.routing import ServiceRoute
-from app.calibrations import service, workflow
-from app.calibrations.core import drift_between, model_from_dict, selection
+from app.calibrations import loading, plots, service, workflow
+from app.calibrations.core import drift_between, selection
 from app.calibrations.schemas import (
     CALIBRATION_EXAMPLE,
     ActivationRead,
@@ -20,14 +20,13 @@ from app.calibrations.schemas import (
 )
 from app.core.db import ReadSession, WriteSession
 from app.core.errors import AppError
-from app.core.idempotency import Idempotency
+from app.core.idempotency import Idempotency, answer_response
 from app.core.inputs import MAX_DB_INT, parse_query_time, to_utc
 from app.core.openapi import problems
 from app.core.pagination import decode_int_cursor, encode_cursor
 from app.core.responses import cached_response, json_response
 from app.devices import service as devices
 from app.grids import service as grids
-from app.plots import PLOT_KINDS, render_plot
 
 router = APIRouter(
     prefix="/v1/devices/{device_id}", tags=["calibrations"], route_class=ServiceRoute
@@ -81,8 +80,8 @@ async def create_calibration(
     """Fit a stored plate measurement with the profile plus overrides."""
     if body.valid_from is not None and body.valid_from.tzinfo is not None:
         to_utc(body.valid_from, "valid_from")
-    idem = Idempotency(request, principal, await request.body())
-    return await run_in_threadpool(
+    idem = Idempotency(request, principal.key_id, await request.body())
+    outcome = await run_in_threadpool(
         workflow.fit_grid,
         read,
         session,
@@ -95,6 +94,7 @@ async def create_calibration(
         role=principal.role,
         idem=idem,
     )
+    return answer_response(outcome.answer)
 
 
 @router.get("/calibrations", response_model=CalibrationList, responses=problems(401, 404, 422))
@@ -173,24 +173,11 @@ def get_model(
     device_id: str, version: int, request: Request, session: ReadSession, _: Reader
 ) -> Response:
     """The exported model: load it with app.numerics.serialize.load_model(body["model"])."""
-    device = devices.get_device(session, device_id)
-    version = existing_version(device_id, version)
-    calibration = service.get_calibration(session, device_id, version, with_model=True)
+    export = loading.model_export(session, device_id, version)
     return cached_response(
         request,
-        f'"{calibration.content_hash[:32]}"',
-        lambda: json_response(
-            {
-                "format": "calib-model/1",
-                "device": device_id,
-                "version": version,
-                "content_hash": calibration.content_hash,
-                "unit": device.unit,
-                "params": calibration.params,
-                "valid_from": calibration.valid_from,
-                "model": calibration.model,
-            }
-        ),
+        f'"{export.content_hash[:32]}"',
+        lambda: json_response(export.document),
         max_age=3600,
     )
 
@@ -214,28 +201,14 @@ def get_plot(
     device_id: str, version: int, filename: str, request: Request, session: ReadSession, _: Reader
 ) -> Response:
     """A plot of the calibration: distortion, surface, residuals, histogram (.svg or .png)."""
-    kind, _dot, fmt = filename.rpartition(".")
-    if kind not in PLOT_KINDS or fmt not in ("svg", "png"):
-        raise AppError(
-            404, f"no plot {filename!r}; plots are {{{', '.join(PLOT_KINDS)}}}.svg or .png"
-        )
-    version = existing_version(device_id, version)
-    calibration = service.get_calibration(session, device_id, version)
-    etag = f'"{calibration.content_hash[:32]}-{kind}-{fmt}"'
-    plots = request.app.state.plots
-
-    def build() -> Response:
-        key = (calibration.id, kind, fmt)
-        image = plots.get(key)
-        if image is None:
-            report = service.get_calibration(session, device_id, version, with_report=True).report
-            image = render_plot(kind, report, fmt)
-            if len(plots) > 256:
-                plots.clear()
-            plots[key] = image
-        return Response(image, media_type="image/svg+xml" if fmt == "svg" else "image/png")
-
-    return cached_response(request, etag, build, max_age=3600)
+    plot = plots.find_plot(session, device_id, version, filename)
+    cache = request.app.state.plots
+    return cached_response(
+        request,
+        plot.etag,
+        lambda: Response(plots.render(session, cache, plot), media_type=plot.media_type),
+        max_age=3600,
+    )
 
 
 @router.post(
@@ -257,12 +230,6 @@ def activate_calibration(
         session, device_id, version, actor=principal.key_id, force=force
     )
     return json_response(done.to_dict())
-
-
-def _loaded_model(session: Any, device_id: str, version: int) -> Any:
-    version = existing_version(device_id, version)
-    calibration = service.get_calibration(session, device_id, version, with_model=True)
-    return model_from_dict(calibration.model)
 
 
 @router.get(
@@ -288,6 +255,7 @@ def _loaded_model(session: Any, device_id: str, version: int) -> Any:
 )
 def get_drift(
     device_id: str,
+    request: Request,
     session: ReadSession,
     _: Reader,
     from_: Annotated[int, Query(alias="from", ge=1, description="Version A.")],
@@ -295,7 +263,8 @@ def get_drift(
 ) -> Response:
     """Difference field between the forward transforms of two versions, µm."""
     devices.get_device(session, device_id)
-    a, b = _loaded_model(session, device_id, from_), _loaded_model(session, device_id, to)
+    models = request.app.state.models
+    a, b = (loading.load_version(session, models, device_id, v).model for v in (from_, to))
     return json_response({"device": device_id, "from": from_, "to": to, **drift_between(a, b)})
 
 

@@ -33,6 +33,7 @@ from app.audit import service as audit
 from app.calibrations.models import STATUSES, Activation, Calibration
 from app.core.db import utcnow
 from app.core.errors import AppError
+from app.core.inputs import MAX_DB_INT
 from app.core.invalidation import Topic
 from app.devices import service as devices
 from app.numerics.fit import FitResult
@@ -127,6 +128,8 @@ def get_calibration(
     with_model: bool = False,
     for_update: bool = False,
 ) -> Calibration:
+    if version > MAX_DB_INT:  # beyond a database integer (PostgreSQL refuses the query)
+        raise not_found(device_id, version)
     query = select(Calibration).where(
         Calibration.device_id == device_id, Calibration.version == version
     )
@@ -138,8 +141,12 @@ def get_calibration(
         query = query.with_for_update()
     calibration = session.scalar(query)
     if calibration is None:
-        raise AppError(404, f"device {device_id!r} has no calibration version {version}")
+        raise not_found(device_id, version)
     return calibration
+
+
+def not_found(device_id: str, version: int) -> AppError:
+    return AppError(404, f"device {device_id!r} has no calibration version {version}")
 
 
 def active_calibration(session: Session, device_id: str) -> Calibration | None:

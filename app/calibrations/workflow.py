@@ -4,6 +4,9 @@ Nothing is written until everything has been computed and validated, and then
 everything (grid, calibration, activation, audit, idempotency record) is written
 in one transaction: bad input never leaves a row behind, and a process killed
 mid-fit leaves nothing at all.
+
+Both return an :class:`Outcome`; the API's routers and the history browser make of
+it what they answer.
 """
 
 from __future__ import annotations
@@ -12,8 +15,8 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
+import orjson
 from sqlalchemy.orm import Session
-from starlette.responses import Response
 
 from app.auth.service import ROLE_RANK
 from app.calibrations import service
@@ -21,7 +24,7 @@ from app.calibrations.core import fit_measurement
 from app.calibrations.models import Calibration
 from app.core.db import utcnow
 from app.core.errors import AppError
-from app.core.idempotency import Idempotency
+from app.core.idempotency import Answer, Idempotency
 from app.core.responses import dumps
 from app.devices import service as devices
 from app.grids import service as grids
@@ -32,11 +35,29 @@ from app.numerics.params import FitParams
 
 @dataclass(frozen=True)
 class Outcome:
-    status: int
-    body: bytes
+    """What an upload or a fit stored: the answer's ``document``, and ``answer``, the same
+    serialised as kept for retries with the request's ``Idempotency-Key``. A retry gets the
+    first answer back (``answer.replayed``; its document is the stored JSON's)."""
 
-    def response(self) -> Response:
-        return Response(self.body, status_code=self.status, media_type="application/json")
+    document: dict[str, Any]
+    answer: Answer
+
+    @classmethod
+    def stored(cls, session: Session, idem: Idempotency, document: dict[str, Any]) -> Outcome:
+        """A new answer (201), kept under the request's key in the same transaction."""
+        answer = Answer(201, dumps(document))
+        idem.save(session, answer.status, answer.body)
+        return cls(document, answer)
+
+    @classmethod
+    def replayed(cls, answer: Answer) -> Outcome:
+        return cls(orjson.loads(answer.body), answer)
+
+    @property
+    def calibration_version(self) -> int | None:
+        """The version of the calibration fitted (None: none was)."""
+        calibration = self.document.get("calibration", self.document)
+        return calibration.get("version") if isinstance(calibration, dict) else None
 
 
 def device_params(
@@ -139,11 +160,11 @@ def upload(
     actor: str,
     role: str,
     idem: Idempotency,
-) -> Response:
+) -> Outcome:
     """POST /grids: parse, test stability, fit (optional), then store all of it at once."""
     replay = idem.replay(read)
     if replay is not None:
-        return replay
+        return Outcome.replayed(replay)
     params = device_params(read, device_id, field="profile")
     policy = activation_policy(read, device_id, role, activate)
     read.rollback()
@@ -159,7 +180,7 @@ def upload(
     devices.lock_device(session, device_id)
     replay = idem.replay(session)
     if replay is not None:
-        return replay
+        return Outcome.replayed(replay)
     grid = grids.new_grid(device_id, parsed, stability, actor=actor)
     session.add(grid)
     session.flush()
@@ -179,14 +200,11 @@ def upload(
             if activating
             else service.read_dict(calibration)
         )
-    body = dumps(
-        {
-            "grid": grids.to_read(grid).model_dump(mode="json", exclude={"measured"}),
-            "calibration": calibration_body,
-        }
-    )
-    idem.save(session, 201, body)
-    return Outcome(201, body).response()
+    document = {
+        "grid": grids.to_read(grid).model_dump(mode="json", exclude={"measured"}),
+        "calibration": calibration_body,
+    }
+    return Outcome.stored(session, idem, document)
 
 
 def fit_grid(
@@ -201,11 +219,11 @@ def fit_grid(
     actor: str,
     role: str,
     idem: Idempotency,
-) -> Response:
+) -> Outcome:
     """POST /calibrations: fit a stored grid with the profile plus ``overrides``."""
     replay = idem.replay(read)
     if replay is not None:
-        return replay
+        return Outcome.replayed(replay)
     params = device_params(read, device_id, overrides)
     policy = activation_policy(read, device_id, role, activate)
     grid = grids.get_grid(read, device_id, grid_id, with_data=True)
@@ -227,7 +245,7 @@ def fit_grid(
     devices.lock_device(session, device_id)
     replay = idem.replay(session)
     if replay is not None:
-        return replay
+        return Outcome.replayed(replay)
     calibration = service.insert_calibration(
         session,
         device_id,
@@ -237,8 +255,7 @@ def fit_grid(
         valid_from=valid_from or measured_at,
         actor=actor,
     )
-    body = dumps(
+    document = (
         _activate_new(session, calibration, actor) if activating else service.read_dict(calibration)
     )
-    idem.save(session, 201, body)
-    return Outcome(201, body).response()
+    return Outcome.stored(session, idem, document)

@@ -78,6 +78,11 @@ class Settings(BaseSettings):
         description="How long a process trusts its cached active version and API keys.",
     )
     model_cache_size: int = Field(default=64, ge=1, description="Loaded models kept per process.")
+    plot_cache_size: int = Field(
+        default=256,
+        ge=1,
+        description="Rendered calibration plots kept per process (API and history browser).",
+    )
     offload_points: int = Field(
         default=20_000,
         ge=1,

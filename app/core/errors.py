@@ -4,15 +4,22 @@ Services raise :class:`AppError` (or let the numerical core's typed
 :class:`~app.numerics.errors.CalibrationError` through); the handlers below turn
 every failure, including FastAPI's own validation and routing errors, into
 ``application/problem+json``.
+
+The numerical core's errors become problems here and nowhere else:
+:func:`calibration_error_problem` for its typed errors (422, the core's message
+verbatim) and :func:`numeric_failure` for what numpy raises when finite but absurd
+data overflow a computation (:data:`NUMERIC_FAILURES`). Any other exception, a
+``ValueError`` included, is a bug: logged with its traceback, answered 500.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from http import HTTPStatus
 from typing import Any
 
+import numpy as np
 import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -85,10 +92,23 @@ def problem_response(
     )
 
 
-def calibration_error_problem(exc: CalibrationError, prefix: str | None = None) -> AppError:
-    """Map a numerical-core error to a 422 naming the field (optionally under ``prefix``)."""
-    field = exc.field or "body"
-    if prefix and exc.field:
+#: What numpy, scipy and the core raise when finite but absurd data (a reading of 1e300,
+#: a plate step of 1e307) overflow a computation: the data are at fault, a 422. Not
+#: ``ValueError``: the core's own are typed (:class:`CalibrationError`), any other is a bug.
+NUMERIC_FAILURES: tuple[type[Exception], ...] = (ArithmeticError, np.linalg.LinAlgError)
+
+
+def calibration_error_problem(
+    exc: CalibrationError,
+    prefix: str | None = None,
+    *,
+    prefixed: Collection[str] | None = None,
+    default_field: str = "body",
+) -> AppError:
+    """A numerical-core error as a 422 with its message, naming its field: under ``prefix``
+    (only the names in ``prefixed``, when given), ``default_field`` when it names none."""
+    field = exc.field or default_field
+    if prefix and exc.field and (prefixed is None or exc.field in prefixed):
         field = f"{prefix}.{exc.field}"
     extra: dict[str, Any] = {}
     if isinstance(exc, OutOfDomainError):
@@ -96,6 +116,14 @@ def calibration_error_problem(exc: CalibrationError, prefix: str | None = None) 
     return AppError(
         422, exc.message, errors=[{"field": field, "message": exc.message}], extra=extra
     )
+
+
+def numeric_failure(exc: BaseException, failed: str, field: str = "measured") -> AppError:
+    """One of :data:`NUMERIC_FAILURES` as a 422 naming ``field``; ``failed`` says what failed
+    ("the fit failed on these data")."""
+    log.warning("numerical failure on the data: %s", failed, extra={"error": repr(exc)})
+    detail = f"{failed}: {exc}"
+    return AppError(422, detail, errors=[{"field": field, "message": detail}])
 
 
 def _loc_to_field(loc: Sequence[Any]) -> str:

@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from app.core.config import Settings
-from app.core.errors import AppError
+from app.core.errors import AppError, calibration_error_problem
 from app.core.inputs import NUL_MESSAGE, parse_json, to_utc, utf8_error
 from app.grids.schemas import NOTE_MAX_LENGTH, OPERATOR_MAX_LENGTH, GridUpload
 from app.numerics.errors import PlateError
@@ -152,8 +152,7 @@ def check_plate_scale(plate: Plate) -> Plate:
 
 
 def plate_error(exc: PlateError) -> AppError:
-    field = exc.field or "measured"
-    return AppError(422, exc.message, errors=[{"field": field, "message": exc.message}])
+    return calibration_error_problem(exc, default_field="measured")
 
 
 def pydantic_error(exc: ValidationError, prefix: str = "") -> AppError:

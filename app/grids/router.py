@@ -11,7 +11,7 @@ from app.auth.routing import ServiceRoute
 from app.calibrations import workflow
 from app.core.db import ReadSession, WriteSession
 from app.core.errors import AppError
-from app.core.idempotency import Idempotency
+from app.core.idempotency import Idempotency, answer_response
 from app.core.openapi import problems
 from app.core.pagination import decode_str_cursor, encode_cursor
 from app.core.responses import cached_response, json_response
@@ -159,8 +159,8 @@ async def upload_grid(
     """Upload a plate measurement (JSON or CSV); by default also fit it."""
     body = await request.body()
     parse = _parser(request, body)
-    idem = Idempotency(request, principal, body)
-    return await run_in_threadpool(
+    idem = Idempotency(request, principal.key_id, body)
+    outcome = await run_in_threadpool(
         workflow.upload,
         read,
         session,
@@ -172,6 +172,7 @@ async def upload_grid(
         role=principal.role,
         idem=idem,
     )
+    return answer_response(outcome.answer)
 
 
 @router.get("", response_model=GridList, responses=problems(401, 404, 422))

@@ -14,10 +14,11 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, undefer
 
 from app.core.db import utcnow
-from app.core.errors import AppError
+from app.core.errors import NUMERIC_FAILURES, AppError, numeric_failure
 from app.grids.models import Grid
 from app.grids.parsing import ParsedUpload
 from app.grids.schemas import GridRead
+from app.numerics.errors import CalibrationError
 from app.numerics.plate import Measurement, Plate
 from app.numerics.stability import linnik_test
 
@@ -38,12 +39,15 @@ def content_hash(plate: Plate, samples: np.ndarray) -> str:
     return digest.hexdigest()
 
 
+#: Absurd but finite readings; the stability test's typed errors are reported the same way.
+STABILITY_FAILURES: tuple[type[Exception], ...] = (CalibrationError, *NUMERIC_FAILURES)
+
+
 def stability_report(measurement: Measurement, p: float) -> dict[str, Any]:
     try:
         return linnik_test(measurement.samples, p).to_dict()
-    except (ValueError, ArithmeticError) as exc:  # absurd but finite readings
-        detail = f"the stability test failed on these data: {exc}"
-        raise AppError(422, detail, errors=[{"field": "measured", "message": detail}]) from None
+    except STABILITY_FAILURES as exc:
+        raise numeric_failure(exc, "the stability test failed on these data") from None
 
 
 def new_grid(

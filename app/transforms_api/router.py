@@ -22,18 +22,17 @@ from starlette.routing import Match, Route
 from starlette.types import Scope
 
 from app.auth.deps import authenticate, check_role
+from app.calibrations.loading import LoadedCalibration
 from app.core.inputs import check_query_names
 from app.core.metrics import POINTS, TRANSFORMS
 from app.core.openapi import problems
 from app.numerics.errors import OutOfDomainError
 from app.numerics.models import TransformResult
 from app.transforms_api import codecs
-from app.transforms_api.cache import LoadedCalibration
 from app.transforms_api.service import (
     Selector,
     cached,
     check_uncertainty_maps,
-    is_accepted,
     parse_inverse_mode,
     parse_policy,
     parse_selector,
@@ -125,7 +124,7 @@ def single_response(
             if sigma is not None:
                 sigma = [float("nan"), float("nan")]
     out_a, out_b = NAMES[direction][1]
-    accepted = is_accepted(entry)
+    accepted = entry.accepted
     body: dict[str, Any] = {
         out_a: a,
         out_b: b,
@@ -167,7 +166,7 @@ async def compute(
 def batch_headers(entry: LoadedCalibration, res: TransformResult) -> dict[str, str]:
     headers = {
         "X-Calibration-Version": str(entry.version),
-        "X-Calibration-Accepted": "true" if is_accepted(entry) else "false",
+        "X-Calibration-Accepted": "true" if entry.accepted else "false",
         "X-Out-Of-Domain-Count": str(int(res.out_of_domain.sum())),
         "X-Not-Converged-Count": str(int(res.not_converged.sum())),
     }
@@ -232,7 +231,7 @@ async def transform(request: Request, device_id: str, direction: str) -> Respons
         "points": res.points,
         "device": entry.device_id,
         "version": entry.version,
-        "accepted": is_accepted(entry),
+        "accepted": entry.accepted,
         "out_of_domain": np.flatnonzero(res.out_of_domain),
     }
     if res.not_converged.any():

@@ -2,20 +2,20 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.calibrations import loading
 from app.calibrations import service as calibrations
-from app.calibrations.core import model_from_dict
+from app.calibrations.loading import LoadedCalibration, ModelCache
 from app.calibrations.models import Calibration
 from app.core.db import Database
 from app.core.errors import AppError
 from app.core.inputs import parse_positive_int, parse_query_time
 from app.devices import service as devices
-from app.transforms_api.cache import LoadedCalibration, ModelCache, ResolverCache
+from app.transforms_api.cache import ResolverCache
 
 POLICIES = ("flag", "nan", "error")
 
@@ -28,20 +28,6 @@ class Selector:
     at: datetime | None = None
     #: A ``version=`` beyond every database's integer range (as given): no calibration has it.
     impossible: str | None = None
-
-
-@dataclass(frozen=True)
-class ServedCalibration(LoadedCalibration):
-    """A loaded calibration with what its answers must say about it: whether it passed the
-    profile's acceptance thresholds (immutable, like everything cached by calibration id;
-    ``version=N`` may serve a calibration that did not)."""
-
-    accepted: bool = True
-    rejection_reasons: tuple[str, ...] = field(default=())
-
-
-def is_accepted(entry: LoadedCalibration) -> bool:
-    return not isinstance(entry, ServedCalibration) or entry.accepted
 
 
 def query_error(name: str, message: str) -> AppError:
@@ -149,31 +135,10 @@ def resolve_and_load(
     stamp = resolver.stamp()  # before the read: an activation committed after it wins
     with db.read_session() as session:
         calibration = _pick(session, device_id, selector)
-        calibration_id, version = calibration.id, calibration.version
         if selector.version is None and selector.at is None and selector.impossible is None:
-            resolver.put_active(device_id, calibration_id, stamp)
-        resolver.put_version(device_id, version, calibration_id)
-        cached_entry = models.get(calibration_id)
-        if cached_entry is not None:
-            return cached_entry
-        extrapolation = str(calibration.params.get("extrapolation", "flag"))
-        accepted, reasons = bool(calibration.accepted), tuple(calibration.rejection_reasons)
-        content_hash = calibration.content_hash
-        model_dict = session.scalar(
-            select(Calibration.model).where(Calibration.id == calibration_id)
-        )
-    entry = ServedCalibration(
-        calibration_id=calibration_id,
-        device_id=device_id,
-        version=version,
-        model=model_from_dict(model_dict or {}),
-        extrapolation=extrapolation,
-        content_hash=content_hash,
-        accepted=accepted,
-        rejection_reasons=reasons,
-    )
-    models.put(entry)
-    return entry
+            resolver.put_active(device_id, calibration.id, stamp)
+        resolver.put_version(device_id, calibration.version, calibration.id)
+        return loading.load(session, models, calibration)
 
 
 def cached(

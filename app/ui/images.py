@@ -1,81 +1,27 @@
-"""Rendered images, cached in process.
+"""Rendered images of the history browser, and their answers.
 
-A calibration never changes, so its plots are cached forever under
-(calibration id, kind, format) — an LRU bounded in entries — and served with a
-strong ETag and ``Cache-Control: private, max-age``. A device's timeline does
-change; it is cached under the digest of the points it draws. Concurrent
-requests for the same missing image wait for one render instead of each
-rendering it.
+A calibration never changes, so its plots are rendered once for the API and the
+browser (:mod:`app.calibrations.plots`, an LRU bounded in entries) and served with
+a strong ETag and ``Cache-Control: private, max-age``. A device's timeline does
+change; it is cached under the digest of the points it draws.
 """
 
 from __future__ import annotations
 
 import hashlib
-import threading
-from collections import OrderedDict
-from collections.abc import Callable, Hashable
-from typing import Generic, TypeVar
+from collections.abc import Callable
 
 from fastapi import Request
 from starlette.responses import Response
 
+from app.core.caching import RenderCache
 from app.core.responses import etag_matches
 
 MEDIA_TYPES = {"svg": "image/svg+xml", "png": "image/png"}
 #: Browsers may keep an immutable image a day without asking again.
 IMMUTABLE_MAX_AGE = 86_400
 
-V = TypeVar("V")
-
-
-class RenderCache(Generic[V]):
-    """Thread-safe LRU of rendered values with one render per missing key."""
-
-    def __init__(self, size: int) -> None:
-        self.size = size
-        self._entries: OrderedDict[Hashable, V] = OrderedDict()
-        self._lock = threading.Lock()
-        self._pending: dict[Hashable, threading.Lock] = {}
-        self.hits = 0
-        self.misses = 0
-
-    def _get(self, key: Hashable) -> V | None:
-        with self._lock:
-            image = self._entries.get(key)
-            if image is not None:
-                self._entries.move_to_end(key)
-            return image
-
-    def get_or_render(self, key: Hashable, render: Callable[[], V]) -> V:
-        image = self._get(key)
-        if image is not None:
-            self.hits += 1
-            return image
-        with self._lock:
-            pending = self._pending.setdefault(key, threading.Lock())
-        with pending:
-            try:
-                image = self._get(key)
-                if image is not None:  # rendered by the thread this one waited for
-                    self.hits += 1
-                    return image
-                self.misses += 1
-                image = render()
-                with self._lock:
-                    self._entries[key] = image
-                    while len(self._entries) > self.size:
-                        self._entries.popitem(last=False)
-                return image
-            finally:
-                with self._lock:
-                    self._pending.pop(key, None)
-
-    def clear(self) -> None:
-        with self._lock:
-            self._entries.clear()
-
-    def __len__(self) -> int:
-        return len(self._entries)
+__all__ = ["IMMUTABLE_MAX_AGE", "MEDIA_TYPES", "RenderCache", "digest", "image_response"]
 
 
 def digest(*parts: object) -> str:

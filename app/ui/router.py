@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import urlencode, urlsplit
 
-import orjson
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
@@ -28,16 +27,16 @@ from starlette.datastructures import UploadFile
 from starlette.responses import RedirectResponse, Response
 
 from app.auth.service import Principal
+from app.calibrations import loading, plots, workflow
 from app.calibrations import service as calibrations
-from app.calibrations import workflow
 from app.core.db import Database, ReadSession
-from app.core.errors import AppError
+from app.core.errors import AppError, calibration_error_problem
 from app.core.idempotency import Idempotency
 from app.core.responses import dumps, etag_matches
 from app.devices import service as devices
 from app.grids import parsing
 from app.numerics.errors import CalibrationError
-from app.plots import PLOT_KINDS, render_drift, render_plot, render_timeline
+from app.plots import PLOT_KINDS, render_drift, render_timeline
 from app.ui import formatting, service
 from app.ui.config import UISettings, signing_key
 from app.ui.images import RenderCache, digest, image_response
@@ -269,7 +268,8 @@ class UIRoute(APIRoute):
             except AppError as exc:
                 return await error_page(request, exc.status, exc.detail)
             except CalibrationError as exc:
-                return await error_page(request, 422, exc.message)
+                problem = calibration_error_problem(exc)
+                return await error_page(request, problem.status, problem.detail)
             except RequestValidationError as exc:
                 fields = ", ".join(".".join(str(p) for p in e.get("loc", ())) for e in exc.errors())
                 return await error_page(request, 422, f"invalid request: {fields}")
@@ -412,38 +412,18 @@ def calibration_page(
     return render(request, who, "calibration.html", context)
 
 
-def _split_filename(filename: str) -> tuple[str, str]:
-    kind, _dot, fmt = filename.rpartition(".")
-    if kind not in PLOT_KINDS or fmt not in ("svg", "png"):
-        raise AppError(
-            404, f"no plot {filename!r}; plots are {{{', '.join(PLOT_KINDS)}}}.svg or .png"
-        )
-    return kind, fmt
-
-
 @router.get("/ui/devices/{device_id}/calibrations/{version}/plots/{filename}")
 def plot_image(
     device_id: str, version: int, filename: str, request: Request, session: ReadSession, _: Reader
 ) -> Response:
-    kind, fmt = _split_filename(filename)
-    cal = calibrations.get_calibration(session, device_id, version)
-    images = ui_state(request).images
-
-    def render_it() -> bytes:
-        full = calibrations.get_calibration(session, device_id, version, with_report=True)
-        return render_plot(kind, full.report, fmt)
-
-    return image_response(
-        request,
-        f'"{cal.content_hash[:32]}-{kind}-{fmt}"',
-        fmt,
-        lambda: images.get_or_render((cal.id, kind, fmt), render_it),
-    )
+    plot = plots.find_plot(session, device_id, version, filename)
+    cache = request.app.state.plots
+    return image_response(request, plot.etag, plot.fmt, lambda: plots.render(session, cache, plot))
 
 
 @router.get("/ui/devices/{device_id}/calibrations/{version}/model.json")
 def model_download(device_id: str, version: int, session: ReadSession, _: Reader) -> Response:
-    body = dumps(service.model_export(session, device_id, version))
+    body = dumps(loading.model_export(session, device_id, version).document)
     name = f"{device_id}-v{version}-model.json"
     return Response(
         body,
@@ -590,7 +570,7 @@ async def upload(device_id: str, request: Request, who: Operator) -> Response:
         )
     except AppError as exc:
         return await _upload_error(request, who, db, device_id, fields, exc.detail, exc.status)
-    version = outcome["calibration"]["version"]
+    version = outcome.calibration_version
     return RedirectResponse(f"/ui/devices/{device_id}/calibrations/{version}", status_code=303)
 
 
@@ -602,10 +582,10 @@ def _upload(
     body: bytes,
     parse: Callable[[], Any],
     activate: bool | None,
-) -> dict[str, Any]:
-    idem = Idempotency(request, principal, body)
+) -> workflow.Outcome:
+    idem = Idempotency(request, principal.key_id, body)
     with db.read_session() as read, db.write_session() as write:
-        response = workflow.upload(
+        return workflow.upload(
             read,
             write,
             device_id,
@@ -616,8 +596,6 @@ def _upload(
             role=principal.role,
             idem=idem,
         )
-    result: dict[str, Any] = orjson.loads(bytes(response.body))
-    return result
 
 
 async def _upload_error(

@@ -1,8 +1,8 @@
 """Read models of the history browser's pages, queried against the service's ORM models.
 
 Nothing here writes. Drift between two versions needs both models loaded; models
-come from the transform endpoints' :class:`~app.transforms_api.cache.ModelCache`
-and drift fields are cached by the pair of calibration ids (both immutable).
+come from the service's one :class:`~app.calibrations.loading.ModelCache` and drift
+fields are cached by the pair of calibration ids (both immutable).
 """
 
 from __future__ import annotations
@@ -16,14 +16,14 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from app.calibrations import loading
 from app.calibrations import service as calibrations
-from app.calibrations.core import drift_between, model_from_dict
+from app.calibrations.core import drift_between
+from app.calibrations.loading import ModelCache
 from app.calibrations.models import Calibration
 from app.devices import service as devices
 from app.devices.models import Device
 from app.grids.models import Grid
-from app.numerics.models import CalibrationModel
-from app.transforms_api.cache import LoadedCalibration, ModelCache
 
 DriftCache = Callable[[Hashable, Callable[[], dict[str, Any]]], dict[str, Any]]
 
@@ -214,36 +214,14 @@ def _assign_validity(
     return timeline
 
 
-def load_model(session: Session, models: ModelCache, calibration_id: int) -> CalibrationModel:
-    entry = models.get(calibration_id)
-    if entry is not None:
-        return entry.model
-    cal = session.get(Calibration, calibration_id)
-    model_dict = session.scalar(select(Calibration.model).where(Calibration.id == calibration_id))
-    assert cal is not None and model_dict is not None
-    model = model_from_dict(model_dict)
-    models.put(
-        LoadedCalibration(
-            calibration_id=cal.id,
-            device_id=cal.device_id,
-            version=cal.version,
-            model=model,
-            extrapolation=str(cal.params.get("extrapolation", "flag")),
-            content_hash=cal.content_hash,
-        )
-    )
-    return model
-
-
 def drift_field(
     session: Session, models: ModelCache, cache: DriftCache, old_id: int, new_id: int
 ) -> dict[str, Any]:
     """The difference field new − old (app.numerics.report.drift), cached by the id pair."""
 
     def compute() -> dict[str, Any]:
-        return drift_between(
-            load_model(session, models, old_id), load_model(session, models, new_id)
-        )
+        old, new = (loading.load_id(session, models, i).model for i in (old_id, new_id))
+        return drift_between(old, new)
 
     return cache(("drift", old_id, new_id), compute)
 
@@ -578,22 +556,6 @@ def calibration_view(session: Session, device_id: str, version: int) -> Calibrat
         )
     ]
     return CalibrationView(device, cal, grid, cal.report or {}, versions)
-
-
-def model_export(session: Session, device_id: str, version: int) -> dict[str, Any]:
-    """The same document as ``GET …/calibrations/{version}/model``."""
-    device = devices.get_device(session, device_id)
-    cal = calibrations.get_calibration(session, device_id, version, with_model=True)
-    return {
-        "format": "calib-model/1",
-        "device": device_id,
-        "version": version,
-        "content_hash": cal.content_hash,
-        "unit": device.unit,
-        "params": cal.params,
-        "valid_from": cal.valid_from,
-        "model": cal.model,
-    }
 
 
 # ----------------------------------------------------------------------------- compare

@@ -230,7 +230,7 @@ def test_plots_are_cached_with_etags(browsers: Browsers, seeded: Seeded) -> None
     etag = first.headers["etag"]
     again = browsers.reader.get(path, headers={"If-None-Match": etag})
     assert again.status_code == 304 and again.headers["etag"] == etag
-    images = browsers.reader.app.state.ui.images  # type: ignore[attr-defined]
+    images = browsers.reader.app.state.plots  # type: ignore[attr-defined]
     hits = images.hits
     assert browsers.reader.get(path).content == first.content
     assert images.hits == hits + 1

@@ -1,4 +1,7 @@
-"""Imports every ORM model so that ``Base.metadata`` is complete (Alembic, tests)."""
+"""Every ORM model, so that ``Base.metadata`` is complete (Alembic, tests).
+
+It sits above the domain packages (and :mod:`app.core`, which imports none of them).
+"""
 
 from app.audit.models import AuditEvent
 from app.auth.models import ApiKey
