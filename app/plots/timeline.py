@@ -202,8 +202,10 @@ def timeline(points: Sequence[Mapping[str, Any]]) -> Figure:
         if s is None:
             continue
         marker, color = STATUS_STYLE.get(status, OTHER_STYLE)
+        # The active calibration on top: refits of one plate share its date.
+        z = 4 if status == "active" else 3
         ax_s.plot(
-            [d], [s], ls="none", marker=marker, color=color, ms=7, mec="white", mew=0.7, zorder=3
+            [d], [s], ls="none", marker=marker, color=color, ms=7, mec="white", mew=0.7, zorder=z
         )
         statuses.setdefault(status)
     top = max((s for _, s in s_pairs), default=1.0) * 1.3
