@@ -2,9 +2,10 @@
 
 The per-degree kernels are generated into ``_generated.py`` (unrolled per polynomial
 degree by ``kernelgen.py``, which also explains their design); the others are written
-by hand in ``pointkernels.py``; both are built from the primitives of
-``kernel_primitives.py``. Models call them through the typed wrappers of
-``kernel_calls.py``; :func:`run` is the untyped entry point below those.
+by hand in ``pointkernels.py`` (the uncertainty maps' in ``lookupkernels.py``); all are
+built from the primitives of ``kernel_primitives.py``. Models call them through the
+typed wrappers of ``kernel_calls.py``; :func:`run` is the untyped entry point below
+those.
 
 Each kernel is a block worker: it claims blocks of points from a shared counter until
 none is left. A serial call runs it on the calling thread; a parallel call also on
@@ -21,8 +22,9 @@ A kernel is compiled with an explicit signature on first use and cached on disk
 for compilation.
 
 Stale caches: numba keys a kernel's cache entry on the source file that *defines* the
-kernel (``_generated.py`` or ``pointkernels.py``: its path and timestamp), not on the
-files of the functions it calls, whose code is compiled (mostly inlined) into it.
+kernel (``_generated.py``, ``pointkernels.py`` or ``lookupkernels.py``: its path and
+timestamp), not on the files of the functions it calls, whose code is compiled (mostly
+inlined) into it.
 After editing ``kernel_primitives.py`` alone, the kernels would load their old
 machine code from the cache: delete the cache files first
 (``find app -name '*.nbi' -delete; find app -name '*.nbc' -delete``), or touch
@@ -61,7 +63,7 @@ import numpy as np
 from numba import njit, types
 from numpy.typing import NDArray
 
-from . import _generated, pointkernels
+from . import _generated, lookupkernels, pointkernels
 from .kernel_primitives import BLOCK
 from .kernelgen import DEGREES, LOCATOR_DEGREES
 
@@ -94,7 +96,8 @@ _COUNTER = types.Array(types.int64, 1, "C")
 
 #: Kernel arguments (each worker takes ``counter, n_blk`` first); the first argument
 #: is always the (N, 2) point array. The first five are generated per degree
-#: (:data:`PER_DEGREE`), the others are hand-written (``pointkernels.py``).
+#: (:data:`PER_DEGREE`), the others are hand-written (``pointkernels.py``, and
+#: ``lookupkernels.py`` for :data:`LOOKUP_KERNELS`).
 SIGNATURES = {
     "poly_eval": types.void(_R2, _R1, _R2, _W2),
     "poly_eval_rect": types.void(_R2, _R1, _R2, _R1, _f, _W2, _WB1),
@@ -110,7 +113,10 @@ SIGNATURES = {
     "radial_eval_rect": types.void(_R2, _R1, _R1, _f, _W2, _WB1),
     "radial_newton": types.void(_R2, _R2, _R1, _f, _f, _i, _W2, _WB1),
     "patch_add": types.void(_R2, _R1, _R1, _R1, _f, _R3, _W2),
-    "patch_fixed_point": types.void(_R2, _R1, _R1, _R1, _f, _R3, _R1, _f, _f, _i, _W2, _WB1, _WB1),
+    "patch_fixed_point": types.void(
+        _R2, _R1, _R1, _R1, _f, _R3, _f, _R1, _f, _f, _i, _W2, _WB1, _WB1
+    ),
+    "uncertainty_at": types.void(_R2, _R2, _R1, _R3, _R1, _W2),
 }
 PER_DEGREE = {
     "poly_eval": DEGREES,
@@ -119,6 +125,9 @@ PER_DEGREE = {
     "combined_forward": DEGREES,
     "grid_forward": LOCATOR_DEGREES,
 }
+
+#: The kernels defined in ``lookupkernels.py`` (the uncertainty maps').
+LOOKUP_KERNELS = frozenset({"uncertainty_at"})
 
 Worker = Callable[..., None]
 _workers: dict[tuple[str, int], Worker] = {}
@@ -138,7 +147,8 @@ def worker(name: str, degree: int = 0) -> Worker:
             fn = _workers.get(key)
             if fn is None:
                 src = _source_name(name, degree)
-                py = getattr(_generated if name in PER_DEGREE else pointkernels, src)
+                hand = lookupkernels if name in LOOKUP_KERNELS else pointkernels
+                py = getattr(_generated if name in PER_DEGREE else hand, src)
                 sig = types.void(_COUNTER, _i, *SIGNATURES[name].args)
                 fn = njit(sig, cache=True, nogil=True, error_model="numpy")(py)
                 _workers[key] = fn

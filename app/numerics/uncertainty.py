@@ -60,7 +60,7 @@ from .errors import CalibrationError
 from .lattice import Lattice, NodeData
 from .models import CalibrationModel
 from .models.radial import fit_radial_map
-from .models.residual import ResidualTable, coarse_indices, grid_smoother, harmonic_fill
+from .models.residual import grid_smoother, harmonic_fill
 from .params import FitParams
 from .plate import Measurement
 from .poly import Window, fit_poly
@@ -91,27 +91,23 @@ class UncertaintyMap:
         values = np.ascontiguousarray(self.values, dtype=np.float64)
         values.setflags(write=False)
         object.__setattr__(self, "values", values)
-        # The node values as a step-1 bilinear table: the kernels' table lookup.
-        table = ResidualTable(
-            1,
-            coarse_indices(self.lattice.cols, 1),
-            coarse_indices(self.lattice.rows, 1),
-            values,
-            np.zeros(values.shape[:2], dtype=bool),
-        )
-        object.__setattr__(self, "_table", table)
-        object.__setattr__(self, "_floor", np.nanmin(values.reshape(-1, 2), axis=0))
+        floor = np.nanmin(values.reshape(-1, 2), axis=0)
+        floor.setflags(write=False)
+        object.__setattr__(self, "_floor", floor)
 
-    def at(self, plate_points: FloatArray) -> FloatArray:
-        """(N, 2) uncertainty at (N, 2) plate positions (mm).
+    def at(self, plate_points: FloatArray, results: FloatArray | None = None) -> FloatArray:
+        """(N, 2) uncertainty at (N, 2) plate positions (mm), NaN where a row of the
+        (N, 2) ``results`` (default: ``plate_points``) is NaN: a point with no result
+        has no uncertainty.
 
         Outside the plate the edge cells' bilinear maps extend (the uncertainty grows
         away from the plate where they rise), never below the smallest node value.
+        One compiled pass (``lookupkernels.uncertainty_at``).
         """
-        out = np.zeros_like(plate_points)
-        kernel_calls.table_add(plate_points, self._table, self.lattice, out)  # type: ignore[attr-defined]
-        np.maximum(out, self._floor, out=out)  # type: ignore[attr-defined]
-        return out
+        pts = np.ascontiguousarray(plate_points, dtype=np.float64)
+        res = pts if results is None else np.ascontiguousarray(results, dtype=np.float64)
+        floor = self._floor  # type: ignore[attr-defined]
+        return kernel_calls.uncertainty_at(pts, res, self.lattice, self.values, floor)
 
     @property
     def largest(self) -> float:

@@ -254,6 +254,37 @@ def test_table_add_matches_numpy(rng, k: int) -> None:
     assert_allclose(out, expected, rtol=1e-13, atol=1e-15)
 
 
+def lookup_ref(pts, res, table, floor) -> np.ndarray:
+    """The uncertainty lookup as three separate steps: a step-1 table lookup into zeros,
+    the floor (numpy's maximum), NaN where the result row is NaN."""
+    out = np.zeros_like(pts)
+    idx_x, idx_y = coarse_indices(table.shape[1], 1), coarse_indices(table.shape[0], 1)
+    kernels.get("table_add")(pts, LAT, idx_x, idx_y, 1.0, table, out)
+    np.maximum(out, floor, out=out)
+    with np.errstate(invalid="ignore"):
+        out[np.isnan(res[:, 0] + res[:, 1])] = np.nan
+    return out
+
+
+def test_uncertainty_at_is_the_lookup_it_fuses_bit_for_bit(rng) -> None:
+    table = rng.uniform(0.2, 3.0, (NY, NX, 2))
+    # A floor above some node values, so that both branches of the floor are taken.
+    floor = np.quantile(table.reshape(-1, 2), 0.3, axis=0)
+    pts = plate_points(rng, 4000, margin=30.0)
+    pts[:5] = [[np.nan, 0.0], [0.0, np.nan], [np.inf, 0.0], [-np.inf, 1e300], [np.inf, -np.inf]]
+    res = pts + rng.normal(0, 1, pts.shape)
+    res[10:20, 0] = np.nan
+    res[20:30, 1] = np.nan
+    frozen(table, floor, pts, res)
+    for results in (res, pts):
+        out = np.empty_like(pts)
+        kernels.get("uncertainty_at")(pts, results, LAT, table, floor, out)
+        assert_array_equal(out, lookup_ref(pts, results, table, floor))
+    finite = np.isfinite(pts).all(axis=1)
+    assert (out[finite] >= floor).all() and (out[finite] == floor).any()
+    assert np.isnan(out[~finite]).all()  # ±inf: the table's extension is inf − inf
+
+
 def test_grid_inverse_matches_numpy(rng) -> None:
     table = rng.normal(1e5, 1e4, (NY, NX, 2))
     pts = plate_points(rng, 4000)
@@ -428,6 +459,7 @@ def _parallel_cases(rng: np.random.Generator) -> list[tuple[str, int, Callable[[
         ("grid_inverse", 0, lambda: (pts, LAT, NX, NY, gtable, 0.01, out2(), flags())),
         ("table_add", 0, lambda: (pts, LAT, *idx2, 2.0, table2, np.zeros((n, 2)))),
         ("rect_ood", 0, lambda: (pts, RECT, 0.1, flags())),
+        ("uncertainty_at", 0, lambda: (pts, pts, LAT, table1, table1[0, 0], out2())),
     ]
     return cases
 

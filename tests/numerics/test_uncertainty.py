@@ -91,6 +91,40 @@ def test_uncertainty_at_a_node_is_the_node_value_and_bounded_outside() -> None:
     assert np.all(maps.forward.at(far[None])[0] >= floor)
 
 
+def _lookup_ref(values: np.ndarray, lattice, at: np.ndarray, results: np.ndarray) -> np.ndarray:
+    """Plain numpy: the bilinear interpolant of the node values (edge cells extended),
+    floored at the smallest node value, NaN where the result is NaN."""
+    x0, y0, isx, isy = lattice.kernel_array
+    rows, cols = values.shape[:2]
+    with np.errstate(invalid="ignore"):
+        fx, fy = (at[:, 0] - x0) * isx, (at[:, 1] - y0) * isy
+        j = np.nan_to_num(np.clip(np.floor(fx), 0, cols - 2)).astype(int)
+        i = np.nan_to_num(np.clip(np.floor(fy), 0, rows - 2)).astype(int)
+    a, b = (fx - j)[:, None], (fy - i)[:, None]
+    low = values[i, j] * (1 - a) + values[i, j + 1] * a
+    high = values[i + 1, j] * (1 - a) + values[i + 1, j + 1] * a
+    out = np.maximum(low * (1 - b) + high * b, np.min(values.reshape(-1, 2), axis=0))
+    out[np.isnan(results).any(axis=1)] = np.nan
+    return out
+
+
+def test_a_batch_uncertainty_is_the_interpolated_node_values() -> None:
+    """The compiled lookup against :func:`_lookup_ref`, both directions, on a batch large
+    enough to run in parallel, with points off the plate and blanked by the policy."""
+    plate = Plate(9, 11, 10.0, 10.0)
+    model = fit(simulate_plate(plate, repetitions=3, seed=4).measurement, FitParams(degree=3)).model
+    maps = model.uncertainty
+    xy = points_on_plate(plate, 40_000, seed=5, margin=-15.0)
+    uv = model.inverse(xy).points
+    fwd = model.forward(uv, "nan", uncertainty=True)
+    inv = model.inverse(xy, "nan", uncertainty=True)
+    for res, at, table in ((fwd, fwd.points, maps.forward), (inv, xy, maps.inverse)):
+        assert 0 < res.out_of_domain.sum() < len(xy) and res.uncertainty is not None
+        expected = _lookup_ref(table.values, model.lattice, at, res.points)
+        np.testing.assert_allclose(res.uncertainty, expected, rtol=1e-13, atol=0)
+        assert np.array_equal(np.isnan(res.uncertainty), np.isnan(expected))
+
+
 def test_a_bare_model_refuses_uncertainty() -> None:
     plate = Plate(7, 9, 10.0, 10.0)
     model = fit_model(NodeData.of_measurement(simulate_plate(plate).measurement), FitParams())

@@ -153,12 +153,8 @@ class CalibrationModel(ABC):
                 "this calibration has no uncertainty maps (it was made before they existed)",
                 "uncertainty",
             )
-        u = getattr(self.uncertainty, direction).at(plate_points)
-        # NaN points (not converged, or blanked by the policy) have no uncertainty;
-        # one sum finds them in a single pass over both columns.
-        blank = np.isnan(result.points[:, 0] + result.points[:, 1])
-        if blank.any():
-            u[blank] = np.nan
+        # NaN points (not converged, or blanked by the policy) have no uncertainty.
+        u = getattr(self.uncertainty, direction).at(plate_points, result.points)
         return dataclasses.replace(result, uncertainty=u)
 
     def forward_point(self, u: float, v: float) -> tuple[float, float, bool]:
