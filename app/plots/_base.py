@@ -10,14 +10,16 @@ of the same report would differ and could not share an ETag.
 from __future__ import annotations
 
 import io
+import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import matplotlib as mpl
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.backends.backend_pdf import PdfPages
 from matplotlib.backends.backend_svg import FigureCanvasSVG
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
@@ -84,6 +86,33 @@ def figure_bytes(fig: Figure, fmt: str) -> bytes:
         FigureCanvasAgg(fig).print_png(
             buf, metadata={"Software": None}, pil_kwargs={"compress_level": 3}
         )
+    return buf.getvalue()
+
+
+def figure_pixels(fig: Figure, dpi: float) -> NDArray[np.uint8]:
+    """(H, W, 3) RGB pixels of ``fig`` drawn at ``dpi``: how a document places a plot
+    (matplotlib cannot nest one figure's vector drawing in another's page)."""
+    fig.set_dpi(dpi)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+#: fontTools logs every table of every font it subsets for a PDF at INFO: dozens of lines
+#: a document in the service's log, none of them news.
+logging.getLogger("fontTools").setLevel(logging.WARNING)
+
+
+def pdf_bytes(figures: Iterable[Figure], metadata: Mapping[str, str]) -> bytes:
+    """A PDF of one page per figure (each its figure's size), identical for identical
+    figures: no creation date. Fonts are embedded as TrueType (``pdf.fonttype`` 42) so
+    that every viewer can search and copy the text."""
+    buf = io.BytesIO()
+    info: dict[str, str | None] = {"CreationDate": None, "Creator": "calib-service"}
+    info.update(metadata)
+    with mpl.rc_context({"pdf.fonttype": 42}), PdfPages(buf, metadata=info) as pdf:
+        for fig in figures:
+            pdf.savefig(fig)
     return buf.getvalue()
 
 

@@ -45,6 +45,7 @@ OPERATIONS = {
     ("get", "/v1/devices/{device_id}/calibrations/{version}"): "get_calibration",
     ("get", "/v1/devices/{device_id}/calibrations/{version}/model"): "get_model",
     ("get", "/v1/devices/{device_id}/calibrations/{version}/plots/{filename}"): "get_plot",
+    ("get", "/v1/devices/{device_id}/calibrations/{version}/certificate.pdf"): "get_certificate",
     ("post", "/v1/devices/{device_id}/calibrations/{version}/activate"): "activate_calibration",
     ("get", "/v1/devices/{device_id}/drift"): "get_drift",
     ("post", "/v1/devices/{device_id}/selection"): "post_selection",
