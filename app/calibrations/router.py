@@ -8,7 +8,7 @@ from starlette.responses import Response
 
 from app.auth.deps import Admin, Operator, Reader
 from app.auth.routing import ServiceRoute
-from app.calibrations import certificate, loading, plots, service, workflow
+from app.calibrations import loading, plots, service, workflow
 from app.calibrations.core import drift_between, selection
 from app.calibrations.schemas import (
     CALIBRATION_EXAMPLE,
@@ -211,38 +211,6 @@ def get_plot(
     )
 
 
-@router.get(
-    "/calibrations/{version}/certificate.pdf",
-    responses={
-        200: {
-            "content": {
-                "application/pdf": {
-                    "schema": {"type": "string", "format": "binary"},
-                    "example": "(PDF bytes)",
-                }
-            },
-            "description": "The certificate, A4; the same record gives the same bytes.",
-        },
-        **problems(401, 404),
-    },
-)
-def get_certificate(
-    device_id: str, version: int, request: Request, session: ReadSession, _: Reader
-) -> Response:
-    """The calibration certificate (PDF): device, plate, method and parameters, fit-node and
-    cross-validated figures against the thresholds, validity, who and when, hashes, plots."""
-    cert = certificate.gather(session, device_id, existing_version(device_id, version))
-    return cached_response(
-        request,
-        cert.etag,
-        lambda: Response(
-            certificate.pdf(cert),
-            media_type="application/pdf",
-            headers={"Content-Disposition": f'attachment; filename="{cert.filename}"'},
-        ),
-    )
-
-
 @router.post(
     "/calibrations/{version}/activate",
     response_model=ActivationRead,
@@ -254,12 +222,25 @@ def activate_calibration(
     session: WriteSession,
     principal: Admin,
     force: Annotated[bool, Query(description="Also activate a rejected calibration.")] = False,
+    reason: Annotated[
+        str | None,
+        Query(
+            description="Why it is activated; kept in the audit log "
+            f"(at most {service.MAX_REASON} characters).",
+        ),
+    ] = None,
 ) -> Response:
     """Make this version the active one (rollback included): it applies from its valid_from on,
-    and the answer lists the periods it now covers and those it took over; audited."""
+    and the answer lists the periods it now covers and those it took over; audited, with
+    the reason given."""
     version = existing_version(device_id, version)
     done = service.activate_version(
-        session, device_id, version, actor=principal.key_id, force=force
+        session,
+        device_id,
+        version,
+        actor=principal.key_id,
+        force=force,
+        reason=service.activation_reason(reason, "query.reason"),
     )
     return json_response(done.to_dict())
 

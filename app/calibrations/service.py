@@ -40,6 +40,8 @@ from app.numerics.fit import FitResult
 from app.numerics.serialize import dump_model
 
 VERSION_RETRIES = 5
+#: The longest reason an activation may carry into the audit log.
+MAX_REASON = 500
 #: A device's active calibration changed: every process's resolver cache forgets the
 #: device's entry once the change commits (keyed by device id).
 ACTIVE_CHANGED = Topic("active calibration")
@@ -253,9 +255,16 @@ def not_yet_valid(calibration: Calibration, now: datetime) -> str | None:
 
 
 def activate(
-    session: Session, device_id: str, version: int, *, actor: str | None, force: bool = False
+    session: Session,
+    device_id: str,
+    version: int,
+    *,
+    actor: str | None,
+    force: bool = False,
+    reason: str | None = None,
 ) -> ActivationResult:
-    """Make ``version`` the active calibration, superseding the current one; audited.
+    """Make ``version`` the active calibration, superseding the current one; audited with
+    ``reason`` (why the engineer activated it; None when none was given).
 
     Records an :class:`Activation` (the calibration claims every time from its
     ``valid_from`` on) and, once the transaction commits, makes this process's caches
@@ -311,18 +320,38 @@ def activate(
         to_version=version,
         rollback=previous is not None and version < previous,
         forced=force,
+        reason=reason,
     )
     ACTIVE_CHANGED.after_commit(session, device_id)
     return ActivationResult(target, covers, replaces, changed=True)
 
 
+def activation_reason(value: str | None, field: str) -> str | None:
+    """The reason of an activation as the audit log keeps it: trimmed, None when blank;
+    422 naming ``field`` when longer than :data:`MAX_REASON` characters."""
+    text = (value or "").strip()
+    if len(text) > MAX_REASON:
+        raise AppError(
+            422,
+            f"{field.rpartition('.')[2]} must be at most {MAX_REASON} characters, got {len(text)}",
+            errors=[{"field": field, "message": f"at most {MAX_REASON} characters"}],
+        )
+    return text or None
+
+
 def activate_version(
-    session: Session, device_id: str, version: int, *, actor: str | None, force: bool = False
+    session: Session,
+    device_id: str,
+    version: int,
+    *,
+    actor: str | None,
+    force: bool = False,
+    reason: str | None = None,
 ) -> ActivationResult:
     """``POST …/calibrations/{version}/activate`` (API and history browser): lock the
     device, then :func:`activate`."""
     devices.lock_device(session, device_id)
-    return activate(session, device_id, version, actor=actor, force=force)
+    return activate(session, device_id, version, actor=actor, force=force, reason=reason)
 
 
 def _iso(moment: datetime) -> str:

@@ -108,7 +108,13 @@ class AuditEventRead(BaseModel):
                     "action": "calibration.activate",
                     "actor": "key_3f9a1c2b4d5e",
                     "at": "2025-03-01T09:31:02Z",
-                    "data": {"from_version": 3, "to_version": 2, "rollback": True, "forced": False},
+                    "data": {
+                        "from_version": 3,
+                        "to_version": 2,
+                        "rollback": True,
+                        "forced": False,
+                        "reason": "v3 drifts at the corners; back to v2 until the re-measure",
+                    },
                 }
             ]
         },

@@ -22,6 +22,7 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
 from fastapi.templating import Jinja2Templates
+from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.responses import RedirectResponse, Response
@@ -34,10 +35,12 @@ from app.core.errors import AppError, calibration_error_problem
 from app.core.idempotency import Idempotency
 from app.core.responses import dumps, etag_matches
 from app.devices import service as devices
+from app.devices.schemas import DeviceCreate, DevicePatch
 from app.grids import parsing
 from app.numerics.errors import CalibrationError
-from app.plots import PLOT_KINDS, render_drift, render_timeline
-from app.ui import formatting, service
+from app.numerics.params import FitParams
+from app.plots import PLOT_KINDS, maps, render_drift, render_timeline, render_vector_map
+from app.ui import formatting, forms, service
 from app.ui.config import UISettings, signing_key
 from app.ui.images import RenderCache, digest, image_response
 from app.ui.session import (
@@ -362,10 +365,13 @@ def _device_view(request: Request, session: Any, device_id: str) -> service.Devi
 
 
 @router.get("/ui/devices/{device_id}")
-def device_page(device_id: str, request: Request, session: ReadSession, who: Reader) -> Response:
+def device_page(
+    device_id: str, request: Request, session: ReadSession, who: Reader, saved: str | None = None
+) -> Response:
     view = _device_view(request, session, device_id)
     points = [row.point() for row in view.rows]
-    return render(request, who, "device.html", {"view": view, "timeline_tag": digest(points)})
+    context = {"view": view, "timeline_tag": digest(points), "saved": saved}
+    return render(request, who, "device.html", context)
 
 
 @router.get("/ui/devices/{device_id}/timeline.svg")
@@ -407,6 +413,8 @@ def calibration_page(
         "tables": service.residual_tables(report),
         "inverse_table": service.inverse_table(report, view.device.unit),
         "stability_table": service.stability_table(report),
+        "stability_threshold": service.stability_threshold(report),
+        "selection": service.selection_view(report),
         "activated": activated,
     }
     return render(request, who, "calibration.html", context)
@@ -432,23 +440,81 @@ def model_download(device_id: str, version: int, session: ReadSession, _: Reader
     )
 
 
+@router.get("/ui/devices/{device_id}/calibrations/{version}/activate")
+def activate_form(
+    device_id: str, version: int, request: Request, session: ReadSession, who: Admin
+) -> Response:
+    """The confirmation step: what activating changes, and a reason for the audit log."""
+    context = service.activation_view(session, device_id, version)
+    return render(request, who, "activate.html", {"confirm": context, "form": {}, "errors": {}})
+
+
 @router.post("/ui/devices/{device_id}/calibrations/{version}/activate")
 async def activate(device_id: str, version: int, request: Request, who: Admin) -> Response:
     form = await request.form()
     check_csrf(who.session, str(form.get(CSRF_FIELD) or ""))
-    force = form.get("force") == "on"
-    assert who.principal is not None
-    await run_in_threadpool(
-        _activate, request.app.state.db, device_id, version, who.principal.key_id, force
-    )
+    fields = {name: str(form.get(name) or "") for name in ("reason", "confirm", "force")}
+    db: Database = request.app.state.db
+    confirm = await run_in_threadpool(_activation_view, db, device_id, version)
+    errors = service.activation_errors(confirm, fields)
+    if not errors:
+        assert who.principal is not None
+        try:
+            await run_in_threadpool(
+                _activate,
+                db,
+                device_id,
+                version,
+                who.principal.key_id,
+                fields["force"] == "on",
+                calibrations.activation_reason(fields["reason"], "reason"),
+            )
+        except AppError as exc:
+            if exc.status != 422 and exc.status != 409:
+                raise
+            errors = {(exc.errors or [{}])[0].get("field", "activation"): exc.detail}
+    if errors:
+        context = {"confirm": confirm, "form": fields, "errors": errors}
+        return render(request, who, "activate.html", context, status=422)
     return RedirectResponse(
         f"/ui/devices/{device_id}/calibrations/{version}?activated=true", status_code=303
     )
 
 
-def _activate(db: Database, device_id: str, version: int, actor: str, force: bool) -> None:
+def _activation_view(db: Database, device_id: str, version: int) -> service.ActivationView:
+    with db.read_session() as session:
+        return service.activation_view(session, device_id, version)
+
+
+def _activate(
+    db: Database, device_id: str, version: int, actor: str, force: bool, reason: str | None
+) -> None:
     with db.write_session() as session:
-        calibrations.activate_version(session, device_id, version, actor=actor, force=force)
+        calibrations.activate_version(
+            session, device_id, version, actor=actor, force=force, reason=reason
+        )
+
+
+Before = Annotated[int | None, Query(ge=1, le=2**63 - 1)]
+
+
+@router.get("/ui/devices/{device_id}/audit")
+def device_audit_page(
+    device_id: str, request: Request, session: ReadSession, who: Reader, before: Before = None
+) -> Response:
+    """The device's audit log: activations with their reasons, profile changes."""
+    device = devices.get_device(session, device_id)
+    page = service.audit_page(session, device_id, before=before)
+    return render(request, who, "audit.html", {"device": device, "page": page, "before": before})
+
+
+@router.get("/ui/audit")
+def audit_log_page(
+    request: Request, session: ReadSession, who: Admin, before: Before = None
+) -> Response:
+    """Every audit event, key management included (admins, as the keys API)."""
+    page = service.audit_page(session, None, before=before)
+    return render(request, who, "audit.html", {"device": None, "page": page, "before": before})
 
 
 @router.get("/ui/devices/{device_id}/compare")
@@ -476,8 +542,68 @@ def compare_page(
         "drift": drift,
         "figures": service.figure_rows(left.report, right.report),
         "params": service.param_rows(left.calibration.params, right.calibration.params),
+        "scales": {kind: _shared_scale(kind, left, right) for kind in VECTOR_MAPS},
     }
     return render(request, who, "compare.html", context)
+
+
+VECTOR_MAPS = ("distortion", "residuals")
+
+
+def _shared_scale(
+    kind: str, left: service.CalibrationView, right: service.CalibrationView
+) -> maps.VectorScale | None:
+    """One arrow scale for both versions' ``kind`` maps (None: a report lacks the map)."""
+    va, vb = left.calibration.version, right.calibration.version
+    try:
+        return maps.shared_scale(kind, [left.report, right.report], note=_scale_note(va, vb))
+    except ValueError:
+        return None
+
+
+def _scale_note(a: int, b: int) -> str:
+    return f"one scale for v{a} and v{b}" if a != b else ""
+
+
+@router.get("/ui/devices/{device_id}/compare/{a}/{b}/{filename}")
+def shared_scale_image(
+    device_id: str,
+    a: int,
+    b: int,
+    filename: str,
+    request: Request,
+    session: ReadSession,
+    _: Reader,
+) -> Response:
+    """Version ``<v>``'s distortion or residual map (``<kind>-<v>.svg`` or ``.png``, v being
+    a or b) drawn at the arrow scale shared with the other version."""
+    stem, _dot, fmt = filename.rpartition(".")
+    kind, _dash, v_text = stem.rpartition("-")
+    if kind not in VECTOR_MAPS or fmt not in ("svg", "png") or v_text not in (str(a), str(b)):
+        raise AppError(
+            404,
+            f"no shared-scale map {filename!r}; ask for distortion-{a}.svg, residuals-{b}.png "
+            "and the like",
+        )
+    left = calibrations.get_calibration(session, device_id, a)
+    right = calibrations.get_calibration(session, device_id, b)
+    images = ui_state(request).images
+
+    def render_it() -> bytes:
+        reports = [
+            calibrations.get_calibration(session, device_id, v, with_report=True).report or {}
+            for v in (a, b)
+        ]
+        scale = maps.shared_scale(kind, reports, note=_scale_note(a, b))
+        return render_vector_map(kind, reports[0 if v_text == str(a) else 1], scale, fmt)
+
+    etag = f'"{left.content_hash[:16]}{right.content_hash[:16]}-{kind}-{v_text}-{fmt}"'
+    return image_response(
+        request,
+        etag,
+        fmt,
+        lambda: images.get_or_render(("shared", left.id, right.id, kind, v_text, fmt), render_it),
+    )
 
 
 @router.get("/ui/devices/{device_id}/drift/{a}/{filename}")
@@ -504,6 +630,155 @@ def drift_image(
         fmt,
         lambda: state.images.get_or_render(("drift", left.id, right.id, fmt), render_it),
     )
+
+
+# ----------------------------------------------------------------------------- devices
+
+
+def _device_form(
+    request: Request,
+    who: Visitor,
+    *,
+    device: Any,
+    form: Mapping[str, str],
+    errors: Mapping[str, str],
+    resolved: Mapping[str, Any],
+    status: int = 200,
+) -> Response:
+    context = {
+        "device": device,
+        "form": form,
+        "errors": errors,
+        "fields": forms.PROFILE_FIELDS,
+        "presets": forms.PRESET_NAMES,
+        "resolved": resolved,
+    }
+    return render(request, who, "device_form.html", context, status=status)
+
+
+def _form_values(form: Mapping[str, Any], names: tuple[str, ...]) -> dict[str, str]:
+    keys = (*names, "preset", *(f.name for f in forms.PROFILE_FIELDS))
+    return {k: str(form.get(k) or "").strip() for k in keys}
+
+
+@router.get("/ui/new-device")
+def new_device_form(request: Request, who: Admin) -> Response:
+    """Create a device: its id, name, unit and fit profile (admins, as the API)."""
+    defaults = FitParams().to_dict()
+    return _device_form(request, who, device=None, form={}, errors={}, resolved=defaults)
+
+
+@router.post("/ui/new-device")
+async def create_device(request: Request, who: Admin) -> Response:
+    form = await request.form()
+    check_csrf(who.session, str(form.get(CSRF_FIELD) or ""))
+    fields = _form_values(form, forms.DEVICE_FIELDS)
+    profile, errors = forms.parse_profile(fields)
+    errors = errors or forms.profile_errors(profile)
+    body = None
+    try:
+        body = DeviceCreate(
+            id=fields["id"],
+            name=fields["name"],
+            description=fields["description"],
+            unit=fields["unit"],
+            profile=profile,
+        )
+    except ValidationError as exc:
+        errors = {**forms.validation_error_fields(exc), **errors}
+    if body is not None and not errors:
+        assert who.principal is not None
+        try:
+            await run_in_threadpool(_create_device, request.app.state.db, body, who.principal)
+        except AppError as exc:
+            errors = forms.app_error_fields(exc, "id" if exc.status == 409 else "profile")
+    if errors:
+        defaults = FitParams().to_dict()
+        return _device_form(
+            request, who, device=None, form=fields, errors=errors, resolved=defaults, status=422
+        )
+    assert body is not None
+    return RedirectResponse(f"/ui/devices/{body.id}?saved=created", status_code=303)
+
+
+def _create_device(db: Database, body: DeviceCreate, principal: Principal) -> None:
+    with db.write_session() as session:
+        devices.create_device(session, body, actor=principal.key_id)
+
+
+@router.get("/ui/devices/{device_id}/edit")
+def edit_device_form(
+    device_id: str, request: Request, session: ReadSession, who: Admin
+) -> Response:
+    """Change a device's name, description and profile (recorded in the audit log)."""
+    device = devices.get_device(session, device_id)
+    form = {
+        "name": device.name,
+        "description": device.description,
+        **forms.profile_inputs(device.profile),
+    }
+    resolved = devices.resolve_params(device.profile, field="profile").to_dict()
+    return _device_form(request, who, device=device, form=form, errors={}, resolved=resolved)
+
+
+@router.post("/ui/devices/{device_id}/edit")
+async def edit_device(device_id: str, request: Request, who: Admin) -> Response:
+    form = await request.form()
+    check_csrf(who.session, str(form.get(CSRF_FIELD) or ""))
+    fields = _form_values(form, ("name", "description"))
+    profile, errors = forms.parse_profile(fields)
+    errors = errors or forms.profile_errors(profile)
+    db: Database = request.app.state.db
+    current = await run_in_threadpool(_device_summary, db, device_id)
+    changes: dict[str, Any] = {
+        k: v
+        for k, v in (
+            ("name", fields["name"]),
+            ("description", fields["description"]),
+            ("profile", profile),
+        )
+        if v != current[k]
+    }
+    patch = None
+    try:
+        patch = DevicePatch(**changes)
+    except ValidationError as exc:
+        errors = {**forms.validation_error_fields(exc), **errors}
+    if patch is not None and not errors and changes:
+        assert who.principal is not None
+        try:
+            await run_in_threadpool(_update_device, db, device_id, patch, who.principal)
+        except AppError as exc:
+            errors = forms.app_error_fields(exc, "profile")
+    if errors:
+        return _device_form(
+            request,
+            who,
+            device=current["device"],
+            form=fields,
+            errors=errors,
+            resolved=current["resolved"],
+            status=422,
+        )
+    outcome = "saved" if changes else "unchanged"
+    return RedirectResponse(f"/ui/devices/{device_id}?saved={outcome}", status_code=303)
+
+
+def _device_summary(db: Database, device_id: str) -> dict[str, Any]:
+    with db.read_session() as session:
+        device = devices.get_device(session, device_id)
+        return {
+            "device": {"id": device.id, "name": device.name, "unit": device.unit},
+            "name": device.name,
+            "description": device.description,
+            "profile": dict(device.profile),
+            "resolved": devices.resolve_params(device.profile, field="profile").to_dict(),
+        }
+
+
+def _update_device(db: Database, device_id: str, patch: DevicePatch, principal: Principal) -> None:
+    with db.write_session() as session:
+        devices.update_device(session, device_id, patch, actor=principal.key_id)
 
 
 # ----------------------------------------------------------------------------- upload

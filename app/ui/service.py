@@ -16,11 +16,14 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from app.audit.models import AuditEvent
+from app.auth.models import ApiKey
 from app.calibrations import loading
 from app.calibrations import service as calibrations
 from app.calibrations.core import drift_between
 from app.calibrations.loading import ModelCache
 from app.calibrations.models import Calibration
+from app.core.db import utcnow
 from app.devices import service as devices
 from app.devices.models import Device
 from app.grids.models import Grid
@@ -339,6 +342,7 @@ def plate_table(
     signed: bool,
     marks: Mapping[tuple[int, int], str] | None = None,
     shade: bool = True,
+    digits_for: Callable[[float], int] | None = None,
 ) -> PlateTable:
     """Per-node values as a table shaped like the plate, shaded by magnitude."""
     plate = report.get("plate") or {}
@@ -364,7 +368,8 @@ def plate_table(
                 title = f"row {i}, col {j}: " + (why or "not measured")
                 cells.append(Cell("—", 0, " ".join([*classes, "missing"]), title))
                 continue
-            text = f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
+            d = digits_for(value) if digits_for is not None else digits
+            text = f"{value:+.{d}f}" if signed else f"{value:.{d}f}"
             title = f"row {i}, col {j}: {text}" + (f" {unit}" if unit else "")
             if mark:
                 title += f" ({_mark_title(mark.split(' '))})"
@@ -500,8 +505,39 @@ def inverse_table(report: Mapping[str, Any], unit: str) -> PlateTable:
     )
 
 
-def stability_table(report: Mapping[str, Any]) -> PlateTable | None:
-    """The smaller of the von Neumann ratios r_u, r_v per node, flagged nodes marked."""
+#: Decimals of the stability ratios and their threshold: at least these, more where
+#: rounding would put a value on the wrong side of the threshold.
+RATIO_DIGITS, THRESHOLD_DIGITS, MAX_DIGITS = 2, 3, 12
+
+
+def _rounded(value: float, digits: int) -> float:
+    return float(f"{value:.{digits}f}")
+
+
+def threshold_digits(threshold: float, values: Sequence[float]) -> int:
+    """Decimals that show ``threshold`` without moving it past any of ``values``: every
+    value below the threshold stays below the shown threshold, and every other stays at
+    or above it."""
+    for digits in range(THRESHOLD_DIGITS, MAX_DIGITS + 1):
+        shown = _rounded(threshold, digits)
+        if all((v < threshold) == (v < shown) for v in values):
+            return digits
+    return MAX_DIGITS
+
+
+def ratio_digits(value: float, threshold: float, shown_threshold: float) -> int:
+    """Decimals that keep ``value``, as shown, on its side of the shown threshold: a value
+    below the threshold (a flag) never reads as equal to it or above, nor a value at or
+    above it as below."""
+    below = value < threshold
+    for digits in range(RATIO_DIGITS, MAX_DIGITS + 1):
+        if (_rounded(value, digits) < shown_threshold) == below:
+            return digits
+    return MAX_DIGITS
+
+
+def _ratios(report: Mapping[str, Any]) -> list[list[float | None]] | None:
+    """The smaller of r_u and r_v per node (None: not tested), rows as stored."""
     stability = report.get("stability") or {}
     ru, rv = stability.get("ratio_u"), stability.get("ratio_v")
     if not isinstance(ru, list) or not isinstance(rv, list):
@@ -509,23 +545,51 @@ def stability_table(report: Mapping[str, Any]) -> PlateTable | None:
     plate = report.get("plate") or {}
     n_rows, n_cols = int(plate.get("rows", 0)), int(plate.get("cols", 0))
     gu, gv = _grid_values(ru, n_rows, n_cols), _grid_values(rv, n_rows, n_cols)
-    smaller = [
+    return [
         [
             min((v for v in (gu[i][j], gv[i][j]) if v is not None), default=None)
             for j in range(n_cols)
         ]
         for i in range(n_rows)
     ]
+
+
+def stability_threshold(report: Mapping[str, Any]) -> tuple[float, int] | None:
+    """The stability test's quantile and the decimals it is shown with (None: untested)."""
+    quantile = _number((report.get("stability") or {}).get("quantile"))
+    ratios = _ratios(report)
+    if quantile is None or ratios is None:
+        return None
+    values = [v for row in ratios for v in row if v is not None and math.isfinite(v)]
+    return quantile, threshold_digits(quantile, values)
+
+
+def stability_table(report: Mapping[str, Any]) -> PlateTable | None:
+    """The smaller of the von Neumann ratios r_u, r_v per node, flagged nodes marked; each
+    shown with enough decimals to stay on its side of the shown threshold."""
+    smaller = _ratios(report)
+    if smaller is None:
+        return None
+    threshold = stability_threshold(report)
+    digits_for = None
+    if threshold is not None:
+        quantile, digits = threshold
+        shown = _rounded(quantile, digits)
+
+        def digits_for(value: float) -> int:
+            return ratio_digits(value, quantile, shown)
+
     marks = dict.fromkeys(_flagged(report), "flagged")
     return plate_table(
         report,
         smaller,
         "Stability ratio r = q²/s², min over u and v",
         "",
-        digits=2,
+        digits=RATIO_DIGITS,
         signed=False,
         marks=marks,
         shade=False,
+        digits_for=digits_for,
     )
 
 
@@ -556,6 +620,262 @@ def calibration_view(session: Session, device_id: str, version: int) -> Calibrat
         )
     ]
     return CalibrationView(device, cal, grid, cal.report or {}, versions)
+
+
+# ----------------------------------------------------------------------------- selection
+
+
+@dataclass(frozen=True)
+class SelectionRow:
+    """One candidate of the selection that chose an ``auto`` calibration's method."""
+
+    label: str
+    params: str
+    fit_s_r: float | None
+    fit_r_max: float | None
+    cv_s_r: float | None
+    cv_s_r_stderr: float | None
+    cv_r_max: float | None
+    complexity: int | None
+    tied_with_best: bool
+    chosen: bool
+    points_per_s: float | None
+    error: str | None
+
+
+@dataclass(frozen=True)
+class SelectionView:
+    scheme: str
+    nodes: int | None
+    tie_rule: str
+    chosen: str | None
+    rows: list[SelectionRow]
+
+
+def _candidate_params(params: Any) -> str:
+    if not isinstance(params, Mapping):
+        return ""
+    return ", ".join(f"{k}={_value(v)}" for k, v in params.items() if k != "method")
+
+
+def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
+    """``report.selection`` (calibrations fitted with method ``auto``) as a table, in the
+    order the candidates were tried; None for any other calibration."""
+    table = report.get("selection")
+    if not isinstance(table, Mapping):
+        return None
+    best = table.get("best") or {}
+    chosen = best.get("label") if isinstance(best, Mapping) else None
+    rows = []
+    for item in table.get("candidates") or []:
+        if not isinstance(item, Mapping):
+            continue
+        fit = item.get("fit") or {}
+        cv = (item.get("cv") or {}).get("forward") or {}
+        complexity = item.get("complexity")
+        rows.append(
+            SelectionRow(
+                label=str(item.get("label", "")),
+                params=_candidate_params(item.get("params")),
+                fit_s_r=_number(fit.get("s_R")),
+                fit_r_max=_number(fit.get("R_max")),
+                cv_s_r=_number(cv.get("s_R")),
+                cv_s_r_stderr=_number(cv.get("s_R_stderr")),
+                cv_r_max=_number(cv.get("R_max")),
+                complexity=complexity if isinstance(complexity, int) else None,
+                tied_with_best=bool(item.get("tied_with_best")),
+                chosen=chosen is not None and item.get("label") == chosen,
+                points_per_s=_number(item.get("points_per_s")),
+                error=item.get("error") if isinstance(item.get("error"), str) else None,
+            )
+        )
+    return SelectionView(
+        scheme=str(table.get("scheme") or ""),
+        nodes=table.get("nodes") if isinstance(table.get("nodes"), int) else None,
+        tie_rule=str(table.get("tie_rule") or ""),
+        chosen=chosen,
+        rows=rows,
+    )
+
+
+# ----------------------------------------------------------------------------- activation
+
+
+@dataclass(frozen=True)
+class ActivationView:
+    """What the confirmation step of an activation shows (plain values: it outlives the
+    session it was read in)."""
+
+    device_id: str
+    device_name: str
+    version: int
+    status: str
+    method: str
+    valid_from: datetime
+    s_r: float | None
+    rejection_reasons: list[str]
+    active_version: int | None
+    active_valid_from: datetime | None
+    #: Why it cannot be activated now (its validity lies ahead), or None.
+    ahead: str | None
+
+
+def activation_view(session: Session, device_id: str, version: int) -> ActivationView:
+    device = devices.get_device(session, device_id)
+    cal = calibrations.get_calibration(session, device_id, version)
+    active = calibrations.active_calibration(session, device_id)
+    return ActivationView(
+        device_id=device.id,
+        device_name=device.name,
+        version=cal.version,
+        status=cal.status,
+        method=cal.method,
+        valid_from=cal.valid_from,
+        s_r=_forward(cal.summary, "s_R"),
+        rejection_reasons=list(cal.rejection_reasons or []),
+        active_version=active.version if active else None,
+        active_valid_from=active.valid_from if active else None,
+        ahead=calibrations.not_yet_valid(cal, utcnow()),
+    )
+
+
+def activation_errors(view: ActivationView, form: Mapping[str, str]) -> dict[str, str]:
+    """The confirmation form's errors by field name (empty: activate)."""
+    errors = {}
+    reason = form.get("reason", "").strip()
+    if not reason:
+        errors["reason"] = "reason is required: say why, for the audit log"
+    elif len(reason) > calibrations.MAX_REASON:
+        errors["reason"] = (
+            f"reason must be at most {calibrations.MAX_REASON} characters, got {len(reason)}"
+        )
+    if form.get("confirm") != "on":
+        errors["confirm"] = "confirm is required: tick the box to confirm the activation"
+    if view.status == "rejected" and form.get("force") != "on":
+        errors["force"] = (
+            f"v{view.version} was rejected by the acceptance thresholds: tick the box to "
+            "activate it anyway"
+        )
+    if view.ahead:
+        errors["activation"] = view.ahead
+    return errors
+
+
+# ----------------------------------------------------------------------------- audit log
+
+AUDIT_PAGE = 50
+AUDIT_ACTIONS = {
+    "calibration.activate": "activated",
+    "calibration.create": "calibration made",
+    "device.create": "device created",
+    "device.profile": "profile changed",
+    "device.update": "device changed",
+    "key.create": "key created",
+    "key.revoke": "key revoked",
+}
+
+
+@dataclass(frozen=True)
+class AuditRow:
+    """One audit event as the log page shows it: who by key label, what in words."""
+
+    id: int
+    at: datetime
+    action: str
+    action_label: str
+    device_id: str | None
+    actor: str | None
+    actor_label: str | None
+    actor_role: str | None
+    details: list[str]
+    reason: str | None
+
+
+@dataclass(frozen=True)
+class AuditPage:
+    rows: list[AuditRow]
+    #: The ``before`` of the next (older) page, or None on the last.
+    older: int | None
+
+
+def _value(value: Any) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, dict):
+        return ", ".join(f"{k}={_value(v)}" for k, v in sorted(value.items())) or "defaults only"
+    return str(value)
+
+
+def _changes(before: Mapping[str, Any], after: Mapping[str, Any]) -> list[str]:
+    """``field: old → new`` for each changed field, profile fields one by one."""
+    out = []
+    for name in sorted({*before, *after}):
+        old, new = before.get(name), after.get(name)
+        if name == "profile" and isinstance(old, dict) and isinstance(new, dict):
+            out += [
+                f"profile.{key}: {_value(old.get(key))} → {_value(new.get(key))}"
+                for key in sorted({*old, *new})
+                if old.get(key) != new.get(key)
+            ]
+        elif old != new:
+            out.append(f"{name}: {_value(old)} → {_value(new)}")
+    return out or ["no field changed"]
+
+
+def audit_details(action: str, data: Mapping[str, Any]) -> list[str]:
+    """The event's data in words, one line per fact."""
+    if action == "calibration.activate":
+        to, previous = data.get("to_version"), data.get("from_version")
+        line = f"v{to} made active" + (f", superseding v{previous}" if previous else "")
+        out = [line]
+        if data.get("rollback"):
+            out.append("rollback to an older version")
+        if data.get("forced"):
+            out.append("forced: the calibration had been rejected")
+        return out
+    if action == "calibration.create":
+        return [f"v{data.get('version')} ({data.get('method')}), stored as {data.get('status')}"]
+    if action == "device.create":
+        return [f"profile: {_value(data.get('profile') or {})}"]
+    if action in ("device.profile", "device.update"):
+        return _changes(data.get("before") or {}, data.get("after") or {})
+    if action in ("key.create", "key.revoke"):
+        role = f" ({data['role']}, “{data.get('label', '')}”)" if "role" in data else ""
+        return [f"key {data.get('key_id')}{role}"]
+    return [f"{k}: {_value(v)}" for k, v in sorted(data.items())]
+
+
+def audit_page(
+    session: Session, device_id: str | None, *, before: int | None, limit: int = AUDIT_PAGE
+) -> AuditPage:
+    """Newest first, ``limit`` events older than ``before``; a device's, or every event."""
+    query = select(AuditEvent, ApiKey.label, ApiKey.role).outerjoin(
+        ApiKey, ApiKey.id == AuditEvent.actor
+    )
+    if device_id is not None:
+        devices.get_device(session, device_id)
+        query = query.where(AuditEvent.device_id == device_id)
+    if before is not None:
+        query = query.where(AuditEvent.id < before)
+    found = session.execute(query.order_by(AuditEvent.id.desc()).limit(limit + 1)).all()
+    rows = [
+        AuditRow(
+            id=event.id,
+            at=event.at,
+            action=event.action,
+            action_label=AUDIT_ACTIONS.get(event.action, event.action),
+            device_id=event.device_id,
+            actor=event.actor,
+            actor_label=label,
+            actor_role=role,
+            details=audit_details(event.action, event.data or {}),
+            reason=(event.data or {}).get("reason"),
+        )
+        for event, label, role in found[:limit]
+    ]
+    return AuditPage(rows, rows[-1].id if len(found) > limit else None)
 
 
 # ----------------------------------------------------------------------------- compare

@@ -435,3 +435,37 @@ def calibration_row(
         first_activated_at=t0 if status != "candidate" else None,
         activated_at=t0 if status != "candidate" else None,
     )
+
+
+def test_an_activation_keeps_its_reason_in_the_audit_log(client: TestClient) -> None:
+    device = make_device(client, {"preset": "scanner"})
+    upload(client, device, simulated(seed=1), params={"activate": "false"})
+    upload(client, device, simulated(seed=2), params={"activate": "false"})
+    long = "x" * 501
+    r = client.post(
+        f"/v1/devices/{device}/calibrations/1/activate", params={"reason": long}, headers=ADMIN
+    )
+    assert r.status_code == 422
+    assert r.json()["detail"] == "reason must be at most 500 characters, got 501"
+    assert r.json()["errors"] == [{"field": "query.reason", "message": "at most 500 characters"}]
+    assert client.get(f"/v1/devices/{device}", headers=ADMIN).json()["active_version"] is None
+    r = client.post(
+        f"/v1/devices/{device}/calibrations/1/activate",
+        params={"reason": "  first plate after the lamp change  "},
+        headers=ADMIN,
+    )
+    assert r.status_code == 200
+    r = client.post(f"/v1/devices/{device}/calibrations/2/activate", headers=ADMIN)
+    assert r.status_code == 200
+    events = client.get(f"/v1/devices/{device}/audit", headers=ADMIN).json()["items"]
+    activations = [e["data"] for e in events if e["action"] == "calibration.activate"]
+    assert activations == [
+        {"from_version": 1, "to_version": 2, "rollback": False, "forced": False, "reason": None},
+        {
+            "from_version": None,
+            "to_version": 1,
+            "rollback": False,
+            "forced": False,
+            "reason": "first plate after the lamp change",
+        },
+    ]

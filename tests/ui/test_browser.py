@@ -27,6 +27,7 @@ CHROMIUM = shutil.which("chromium") or (
 )
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
 ADMIN_SECRET = "calib_browser_admin_secret_0123456789"
+AUTO_DEVICE = "commissioning-1"
 
 pytestmark = [
     pytest.mark.browser,
@@ -74,6 +75,17 @@ def _seed(url: str) -> tuple[str, dict[str, str]]:
             )
             r = api.post(f"/v1/devices/{device}/grids", json=body, params={"activate": activate})
             r.raise_for_status()
+        api.post(
+            "/v1/devices",
+            json={
+                "id": AUTO_DEVICE,
+                "name": "Commissioning scanner",
+                "unit": "counts",
+                "profile": {"method": "auto"},
+            },
+        ).raise_for_status()
+        body = upload_body(film_plate(11), measured_at="2025-01-20T09:00:00Z", operator="seed")
+        api.post(f"/v1/devices/{AUTO_DEVICE}/grids", json=body).raise_for_status()
     return device, secrets
 
 
@@ -126,6 +138,8 @@ class Tab:
     site: Site
     errors: list[str] = field(default_factory=list)
     expected: list[str] = field(default_factory=list)
+    requested: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
 
     def goto(self, path: str) -> Any:
         return self.page.goto(self.site.url + path)
@@ -157,6 +171,8 @@ def open_tab(chromium: Any, site: Site, role: str) -> Tab:
     tab = Tab(context.new_page(), site)
     tab.page.on("console", lambda m: tab.errors.append(m.text) if m.type == "error" else None)
     tab.page.on("pageerror", lambda e: tab.errors.append(str(e)))
+    tab.page.on("request", lambda r: tab.requested.append(r.url))
+    tab.page.on("requestfailed", lambda r: tab.failed.__setitem__(r.url, r.failure or ""))
     tab.goto("/")
     assert "/ui/signin" in tab.page.url
     tab.shot("01-signin")
@@ -192,24 +208,158 @@ def test_admin_browses_compares_and_activates(chromium: Any, site: Site) -> None
     assert page.locator("#stability-table td.flagged").count() > 0
     tab.shot("04-calibration-v3")
 
+    legend = page.locator("#stability-table + .legend, p.legend").first.inner_text()
+    assert "a flag alone is no drift" in legend
+
     page.get_by_label("compare with").select_option("1")
     page.get_by_role("button", name="Compare").click()
     page.wait_for_url("**/compare?*")
     page.wait_for_load_state("load")
     tab.assert_images_loaded(5)
     assert "Drift from v1 to v3" in page.content()
+    # Both versions' vector maps at one scale, said in the caption and drawn so.
+    caption = page.locator("#shared-scale").inner_text()
+    assert "Distortion maps: both versions at one arrow scale" in caption
+    shared = page.eval_on_selector_all(
+        ".side img", "els => els.map(e => [e.getAttribute('src'), e.naturalWidth])"
+    )
+    assert [src.rsplit("/", 1)[1] for src, _ in shared] == [
+        "distortion-1.svg", "residuals-1.svg", "distortion-3.svg", "residuals-3.svg"
+    ]  # fmt: skip
+    widths = {w for _, w in shared}
+    assert len(widths) == 1 and widths.pop() > 100
     tab.shot("05-compare-v1-v3")
 
     tab.goto(f"/ui/devices/{device}/calibrations/3")
+    page.get_by_role("link", name="Activate v3…").click()
+    page.wait_for_url("**/calibrations/3/activate")
+    assert "v2" in page.locator("#activation-effect").inner_text()  # what it supersedes
+    tab.shot("06-activate-confirm")
+    # Chromium refuses the form without a reason and the confirmation (required fields) ...
+    page.get_by_role("button", name="Activate v3").click()
+    assert page.url.endswith("/calibrations/3/activate")
+    assert page.eval_on_selector("#reason", "e => e.validity.valueMissing")
+    # ... and so does the server, naming each field, when the browser does not check.
+    page.eval_on_selector("#activation", "f => { f.noValidate = true; }")
+    page.get_by_label("Reason (kept in the audit log)").fill("   ")
+    page.get_by_role("button", name="Activate v3").click()
+    page.wait_for_load_state("load")
+    alert = page.get_by_role("alert").inner_text()
+    assert "reason is required" in alert and "confirm is required" in alert
+    assert page.locator("#err-reason").is_visible() and page.locator("#err-confirm").is_visible()
+    tab.shot("06b-activate-errors")
+    tab.expected.append("status of 422")
+    page.get_by_label("Reason (kept in the audit log)").fill("plate of March: corners re-measured")
+    page.get_by_label("I confirm").check()
     page.get_by_role("button", name="Activate v3").click()
     page.wait_for_url("**/calibrations/3?activated=true")
     assert page.get_by_role("status").inner_text().startswith("Version 3 is now the active")
-    tab.shot("06-activated-v3")
+    tab.shot("06c-activated-v3")
     with httpx.Client(base_url=site.url) as api:
         got = api.get(
             f"/v1/devices/{device}", headers={"Authorization": f"Bearer {ADMIN_SECRET}"}
         ).json()
     assert got["active_version"] == 3
+
+    # The audit log keeps the reason and names the key by its label.
+    tab.goto(f"/ui/devices/{device}")
+    page.locator("main").get_by_role("link", name="Audit log").click()
+    page.wait_for_url(f"**/ui/devices/{device}/audit")
+    row = page.locator('#audit tr[data-action="calibration.activate"]').first
+    assert "plate of March: corners re-measured" in row.locator("td.reason").inner_text()
+    assert row.locator("td.actor").inner_text().startswith("CALIB_ADMIN_KEY")
+    assert "v3 made active, superseding v2" in row.inner_text()
+    tab.shot("10-audit-log")
+    tab.goto("/ui/audit")
+    made = page.locator('#audit tr[data-action="key.create"]')
+    assert made.count() == 3  # CALIB_ADMIN_KEY's, made by the service, and the seed's two
+    assert made.last.locator("td.actor").inner_text() == "the service"
+    assert made.first.locator("td.actor").inner_text() == "CALIB_ADMIN_KEY (admin)"
+    tab.shot("11-audit-log-service")
+    tab.assert_no_console_errors()
+
+
+def test_admin_creates_and_edits_a_device(chromium: Any, site: Site) -> None:
+    tab = open_tab(chromium, site, "admin")
+    page = tab.page
+    page.get_by_role("link", name="New device").click()
+    page.wait_for_url("**/ui/new-device")
+    tab.shot("12-new-device")
+    page.get_by_label("id", exact=True).fill("table-7")
+    page.get_by_label("name", exact=True).fill("Measuring table 7")
+    page.get_by_label("unit", exact=True).fill("mm")
+    page.get_by_label("preset").select_option("measuring-table")
+    page.get_by_label("max_s_r_um").fill("x1")  # not a number: the server names it
+    page.get_by_role("button", name="Create device").click()
+    page.wait_for_load_state("load")
+    assert page.locator("#err-max_s_r_um").inner_text() == "max_s_r_um must be a number, got 'x1'"
+    assert page.get_by_label("name", exact=True).input_value() == "Measuring table 7"
+    assert page.get_by_label("preset").input_value() == "measuring-table"
+    tab.shot("13-new-device-error")
+    tab.expected.append("status of 422")
+    page.get_by_label("max_s_r_um").fill("1.5")
+    page.get_by_role("button", name="Create device").click()
+    page.wait_for_url("**/ui/devices/table-7?saved=created")
+    assert "Device table-7 created." in page.get_by_role("status").inner_text()
+
+    page.get_by_role("link", name="Edit device and profile").click()
+    page.wait_for_url("**/ui/devices/table-7/edit")
+    assert page.get_by_label("max_s_r_um").input_value() == "1.5"
+    page.get_by_label("degree", exact=True).fill("2")
+    page.get_by_label("auto_activate").select_option("no")
+    tab.shot("14-edit-device")
+    page.get_by_role("button", name="Save changes").click()
+    page.wait_for_url("**/ui/devices/table-7?saved=saved")
+    with httpx.Client(base_url=site.url) as api:
+        got = api.get(
+            "/v1/devices/table-7", headers={"Authorization": f"Bearer {ADMIN_SECRET}"}
+        ).json()
+    assert got["profile"] == {
+        "preset": "measuring-table",
+        "max_s_r_um": 1.5,
+        "degree": 2,
+        "auto_activate": False,
+    }
+    assert page.locator("table.params").first.inner_text().count("auto_activate") == 1
+    tab.shot("15-device-edited")
+    tab.assert_no_console_errors()
+
+
+def test_auto_calibration_shows_its_selection_table(chromium: Any, site: Site) -> None:
+    tab = open_tab(chromium, site, "reader")
+    page = tab.page
+    tab.goto(f"/ui/devices/{AUTO_DEVICE}/calibrations/1")
+    page.wait_for_load_state("load")
+    table = page.locator("#selection-table")
+    assert table.locator("tbody tr").count() >= 20  # poly 1–7, radial, combined, interp
+    chosen = table.locator("tr.chosen")
+    assert chosen.count() == 1
+    assert chosen.locator("th").inner_text().endswith("chosen")
+    section = page.locator("section[aria-labelledby=h-selection]")
+    section.screenshot(path=str(site.shots / "16-selection-table.png"))
+    tab.assert_no_console_errors()
+
+
+def test_api_documentation_loads_only_local_assets(chromium: Any, site: Site) -> None:
+    tab = open_tab(chromium, site, "reader")
+    page = tab.page
+    page.get_by_role("link", name="API documentation").click()
+    page.wait_for_url("**/docs")
+    page.locator(".swagger-ui .info .title").wait_for()
+    assert page.locator(".swagger-ui .info .title").inner_text().startswith("Calibration service")
+    assert page.locator(".opblock").count() > 20  # the operations rendered
+    tab.shot("17-docs")
+    tab.goto("/redoc")
+    page.locator("h1").first.wait_for()
+    assert "Calibration service" in page.locator("h1").first.inner_text()
+    tab.shot("18-redoc")
+    # blob: and data: URLs are made in the page (Swagger UI's logo). ReDoc's bundle asks
+    # for its maker's logo from a CDN: the pages' CSP stops it in the browser.
+    local = (site.url, "data:", f"blob:{site.url}")
+    foreign = {u for u in tab.requested if not u.startswith(local)}
+    assert foreign <= {"https://cdn.redoc.ly/redoc/logo-mini.svg"}
+    assert {u: tab.failed.get(u) for u in foreign} == dict.fromkeys(foreign, "csp")
+    tab.expected.append("cdn.redoc.ly/redoc/logo-mini.svg")
     tab.assert_no_console_errors()
 
 
@@ -227,7 +377,7 @@ def test_operator_uploads_a_plate_and_lands_on_it(chromium: Any, site: Site) -> 
     page.wait_for_load_state("load")
     tab.assert_images_loaded(4)
     assert "calibration v4" in page.locator("h1").inner_text()
-    assert page.get_by_role("button", name="Activate v4").count() == 0, "operators cannot"
+    assert page.get_by_role("link", name="Activate v4…").count() == 0, "operators cannot"
     tab.shot("08-uploaded-v4")
     tab.assert_no_console_errors()
 
@@ -236,7 +386,7 @@ def test_reader_is_refused(chromium: Any, site: Site) -> None:
     tab = open_tab(chromium, site, "reader")
     page = tab.page
     tab.goto(f"/ui/devices/{site.device}/calibrations/2")
-    assert page.get_by_role("button", name="Activate v2").count() == 0
+    assert page.get_by_role("link", name="Activate v2…").count() == 0
     assert page.get_by_role("link", name="Upload a plate measurement").count() == 0
     token = page.locator("input[name=csrf_token]").first.get_attribute("value")
     r = page.request.post(

@@ -7,11 +7,13 @@ import math
 import re
 from typing import Any
 
+import numpy as np
 import orjson
 from fastapi.testclient import TestClient
 
 from app.numerics.plate import Measurement
 from app.numerics.simulate import SimulatedDevice, camera_plate, simulate_plate
+from app.plots import magnification
 from app.ui.formatting import num
 from tests.conftest import ADMIN, Keys, make_device, table_counts, upload
 from tests.ui.conftest import Browsers, Seeded, browser, csrf_of, film_plate, secret_of, sign_in
@@ -248,8 +250,36 @@ def test_compare_page_shows_both_versions_and_the_drift(
     drift = api(client, f"/v1/devices/{seeded.device}/drift", **{"from": 1, "to": 3})
     assert f"RMS <strong>{num(drift['rms_um'], 2)} µm</strong>" in page.text
     assert "/drift/1/3.svg" in page.text
-    for v in (1, 3):
-        assert f"/calibrations/{v}/plots/distortion.svg" in page.text
+    reports = [
+        api(client, f"/v1/devices/{seeded.device}/calibrations/{v}")["report"] for v in (1, 3)
+    ]
+    for kind, field in (("distortion", ("distortion",)), ("residuals", ("forward", "residuals"))):
+        # one scale: the smaller of the two maps' own magnifications (the larger vectors)
+        own = []
+        for report in reports:
+            vectors = report
+            for key in field:
+                vectors = vectors[key]
+            vx, vy = (np.array(vectors[c], dtype=float) for c in ("x", "y"))
+            step = min(report["plate"]["step_x"], report["plate"]["step_y"])
+            own.append(magnification(vx, vy, step))
+        label = "Distortion" if kind == "distortion" else "Residual"
+        assert f"{label} maps: both versions at one arrow scale, vectors ×{min(own):g}" in (
+            page.text
+        )
+        for v in (1, 3):
+            src = f"/ui/devices/{seeded.device}/compare/1/3/{kind}-{v}.svg"
+            assert f'src="{src}"' in page.text
+            image = browsers.reader.get(src)
+            assert image.status_code == 200 and image.headers["content-type"] == "image/svg+xml"
+    assert (
+        browsers.reader.get(f"/ui/devices/{seeded.device}/compare/1/3/surface-1.svg").status_code
+        == 404
+    )
+    assert (
+        browsers.reader.get(f"/ui/devices/{seeded.device}/compare/1/3/distortion-2.svg").status_code
+        == 404
+    )
     image = browsers.reader.get(f"/ui/devices/{seeded.device}/drift/1/3.svg")
     assert image.status_code == 200 and b"Drift" in image.content
 
@@ -287,22 +317,84 @@ def test_reader_is_refused_upload_and_activation(
         data={"csrf_token": csrf_of(page.text)},
     )
     assert r.status_code == 403
+    for web in (browsers.reader, browsers.operator):
+        r = web.get(f"/ui/devices/{seeded.device}/calibrations/3/activate")
+        assert r.status_code == 403 and "needs the admin role" in r.text
     assert api(client, f"/v1/devices/{seeded.device}/calibrations/3")["status"] == "candidate"
 
 
-def test_activation_needs_csrf_then_activates(browsers: Browsers, client: TestClient) -> None:
+def test_activation_asks_for_confirmation_and_a_reason(
+    browsers: Browsers, client: TestClient
+) -> None:
     device = make_device(client, {"preset": "scanner"})
     upload(client, device, film_plate(3))
     upload(client, device, film_plate(4), params={"activate": "false"})
     path = f"/ui/devices/{device}/calibrations/2"
     page = browsers.admin.get(path)
-    assert "Activate v2" in page.text
+    assert f'href="{path}/activate">Activate v2…</a>' in page.text
+    form = browsers.admin.get(f"{path}/activate")
+    assert form.status_code == 200
+    assert 'name="reason"' in form.text and "required" in form.text
+    assert f'href="/ui/devices/{device}/calibrations/1">v1</a>' in form.text  # active now
+    token = csrf_of(form.text)
     assert browsers.admin.post(f"{path}/activate", data={}).status_code == 403
+    # Neither a reason nor the confirmation: both named, nothing activated.
+    r = browsers.admin.post(f"{path}/activate", data={"csrf_token": token, "reason": "  "})
+    assert r.status_code == 422
+    assert "reason is required: say why, for the audit log" in r.text
+    assert "confirm is required: tick the box to confirm the activation" in r.text
+    assert 'id="reason" name="reason"' in r.text and 'aria-invalid="true"' in r.text
+    # The reason typed is kept when only the confirmation is missing.
+    r = browsers.admin.post(
+        f"{path}/activate", data={"csrf_token": token, "reason": "new lamp <fitted>"}
+    )
+    assert r.status_code == 422 and ">new lamp &lt;fitted&gt;</textarea>" in r.text
+    assert "reason is required" not in r.text
+    r = browsers.admin.post(
+        f"{path}/activate", data={"csrf_token": token, "reason": "x" * 501, "confirm": "on"}
+    )
+    assert r.status_code == 422 and "reason must be at most 500 characters, got 501" in r.text
     assert api(client, f"/v1/devices/{device}")["active_version"] == 1
-    r = browsers.admin.post(f"{path}/activate", data={"csrf_token": csrf_of(page.text)})
+    r = browsers.admin.post(
+        f"{path}/activate",
+        data={"csrf_token": token, "reason": "new lamp fitted", "confirm": "on"},
+    )
     assert r.status_code == 303 and r.headers["location"] == f"{path}?activated=true"
     assert api(client, f"/v1/devices/{device}")["active_version"] == 2
     assert "is now the active calibration" in browsers.admin.get(r.headers["location"]).text
+    events = api(client, f"/v1/devices/{device}/audit")["items"]
+    assert events[0]["action"] == "calibration.activate"
+    assert events[0]["actor"] == "key_env_admin"
+    assert events[0]["data"] == {
+        "from_version": 1,
+        "to_version": 2,
+        "rollback": False,
+        "forced": False,
+        "reason": "new lamp fitted",
+    }
+
+
+def test_a_rejected_calibration_needs_the_force_box_too(
+    browsers: Browsers, client: TestClient
+) -> None:
+    device = make_device(client, {"preset": "scanner", "max_s_r_um": 0.001})
+    upload(client, device, film_plate(3))
+    path = f"/ui/devices/{device}/calibrations/1"
+    assert api(client, f"{path.replace('/ui', '/v1')}")["status"] == "rejected"
+    form = browsers.admin.get(f"{path}/activate")
+    assert "was rejected by the acceptance thresholds" in form.text
+    data = {"csrf_token": csrf_of(form.text), "reason": "accepted by hand", "confirm": "on"}
+    r = browsers.admin.post(f"{path}/activate", data=data)
+    assert r.status_code == 422
+    assert "v1 was rejected by the acceptance thresholds: tick the box to activate it anyway" in (
+        r.text
+    )
+    assert api(client, f"/v1/devices/{device}")["active_version"] is None
+    r = browsers.admin.post(f"{path}/activate", data={**data, "force": "on"})
+    assert r.status_code == 303
+    events = api(client, f"/v1/devices/{device}/audit")["items"]
+    assert events[0]["data"]["forced"] is True
+    assert events[0]["data"]["reason"] == "accepted by hand"
 
 
 def test_operator_uploads_csv_and_lands_on_the_calibration(
