@@ -8,7 +8,7 @@ from starlette.responses import Response
 
 from app.auth.deps import Admin, Operator, Reader
 from app.auth.routing import ServiceRoute
-from app.calibrations import loading, plots, service, workflow
+from app.calibrations import certificate, loading, plots, service, workflow
 from app.calibrations.core import drift_between, selection
 from app.calibrations.schemas import (
     CALIBRATION_EXAMPLE,
@@ -208,6 +208,38 @@ def get_plot(
         plot.etag,
         lambda: Response(plots.render(session, cache, plot), media_type=plot.media_type),
         max_age=3600,
+    )
+
+
+@router.get(
+    "/calibrations/{version}/certificate.pdf",
+    responses={
+        200: {
+            "content": {
+                "application/pdf": {
+                    "schema": {"type": "string", "format": "binary"},
+                    "example": "(PDF bytes)",
+                }
+            },
+            "description": "The certificate, A4; the same record gives the same bytes.",
+        },
+        **problems(401, 404),
+    },
+)
+def get_certificate(
+    device_id: str, version: int, request: Request, session: ReadSession, _: Reader
+) -> Response:
+    """The calibration certificate (PDF): device, plate, method and parameters, fit-node and
+    cross-validated figures against the thresholds, validity, who and when, hashes, plots."""
+    cert = certificate.gather(session, device_id, existing_version(device_id, version))
+    return cached_response(
+        request,
+        cert.etag,
+        lambda: Response(
+            certificate.pdf(cert),
+            media_type="application/pdf",
+            headers={"Content-Disposition": f'attachment; filename="{cert.filename}"'},
+        ),
     )
 
 

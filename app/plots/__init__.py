@@ -19,6 +19,10 @@ input (no date, fixed ids), which lets the service cache and ETag it.
     A device's history: s_R and drift RMS over time.
 ``render_drift(drift, plate, fmt="svg")``
     The difference field between two calibrations as a magnified vector map.
+``render_pdf(build, metadata)``, ``plot_pixels(kind, report, dpi)``
+    Documents (the calibration certificate): ``build`` makes the pages' figures, and
+    places plots on them as ``plot_pixels`` images; the PDF has no creation date, so
+    the same pages give the same bytes.
 
 Unknown kinds or formats and reports lacking what a plot needs raise
 ``ValueError`` with a message naming the missing or wrong field.
@@ -41,19 +45,23 @@ always keeping the highlighted node.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
+import numpy as np
 from matplotlib.figure import Figure
+from numpy.typing import NDArray
 
 from . import histograms, maps, timeline
-from ._base import FORMATS, check_format, figure_bytes, magnification
+from ._base import FORMATS, check_format, figure_bytes, figure_pixels, magnification, pdf_bytes
 
 __all__ = [
     "FORMATS",
     "PLOT_KINDS",
     "magnification",
+    "plot_pixels",
     "render_drift",
+    "render_pdf",
     "render_plot",
     "render_timeline",
 ]
@@ -70,7 +78,8 @@ PLOT_KINDS: tuple[str, ...] = tuple(_BUILDERS)
 #: Matplotlib's text layout and mathtext parser (pyparsing) keep shared state and fail
 #: intermittently under concurrent use; rendering is CPU-bound under the GIL anyway, so
 #: one render at a time costs nothing and makes the server's worker threads safe.
-_RENDER_LOCK = threading.Lock()
+#: Re-entrant: a document's build renders its plots inside its own render.
+_RENDER_LOCK = threading.RLock()
 
 
 def _render(build: Callable[[], Figure], fmt: str) -> bytes:
@@ -78,14 +87,34 @@ def _render(build: Callable[[], Figure], fmt: str) -> bytes:
         return figure_bytes(build(), fmt)
 
 
+def _builder(kind: str, report: Mapping[str, Any]) -> Callable[[], Figure]:
+    if kind not in _BUILDERS:
+        raise ValueError(f"unknown plot kind {kind!r}; known kinds: {', '.join(PLOT_KINDS)}")
+    if not isinstance(report, Mapping):
+        raise ValueError(f"report must be an object, got {type(report).__name__}")
+    return lambda: _BUILDERS[kind](report)
+
+
 def render_plot(kind: str, report: Mapping[str, Any], fmt: str = "svg") -> bytes:
     """Render one plot of a calibration report as SVG or PNG bytes."""
     if kind not in _BUILDERS:
         raise ValueError(f"unknown plot kind {kind!r}; known kinds: {', '.join(PLOT_KINDS)}")
     check_format(fmt)
-    if not isinstance(report, Mapping):
-        raise ValueError(f"report must be an object, got {type(report).__name__}")
-    return _render(lambda: _BUILDERS[kind](report), fmt)
+    return _render(_builder(kind, report), fmt)
+
+
+def plot_pixels(kind: str, report: Mapping[str, Any], dpi: float = 200) -> NDArray[np.uint8]:
+    """One plot of a calibration report as (H, W, 3) RGB pixels at ``dpi``, for documents."""
+    build = _builder(kind, report)
+    with _RENDER_LOCK:
+        return figure_pixels(build(), dpi)
+
+
+def render_pdf(build: Callable[[], Iterable[Figure]], metadata: Mapping[str, str]) -> bytes:
+    """A PDF with one page per figure that ``build`` makes (``metadata``: Title, Author,
+    Subject, Keywords), byte-identical for identical pages."""
+    with _RENDER_LOCK:
+        return pdf_bytes(build(), metadata)
 
 
 def render_timeline(points: Sequence[Mapping[str, Any]], fmt: str = "svg") -> bytes:
