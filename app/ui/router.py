@@ -28,12 +28,12 @@ from starlette.datastructures import UploadFile
 from starlette.responses import RedirectResponse, Response
 
 from app.auth.service import Principal
-from app.calibrations import loading, plots, workflow
+from app.calibrations import certificate, loading, plots, workflow
 from app.calibrations import service as calibrations
 from app.core.db import Database, ReadSession
 from app.core.errors import AppError, calibration_error_problem
 from app.core.idempotency import Idempotency
-from app.core.responses import dumps, etag_matches
+from app.core.responses import cached_response, dumps, etag_matches
 from app.devices import service as devices
 from app.devices.schemas import DeviceCreate, DevicePatch
 from app.grids import parsing
@@ -447,6 +447,23 @@ def activate_form(
     """The confirmation step: what activating changes, and a reason for the audit log."""
     context = service.activation_view(session, device_id, version)
     return render(request, who, "activate.html", {"confirm": context, "form": {}, "errors": {}})
+
+
+@router.get("/ui/devices/{device_id}/calibrations/{version}/certificate.pdf")
+def certificate_download(
+    device_id: str, version: int, request: Request, session: ReadSession, _: Reader
+) -> Response:
+    """The API's certificate, for a signed-in browser."""
+    cert = certificate.gather(session, device_id, version)
+    return cached_response(
+        request,
+        cert.etag,
+        lambda: Response(
+            certificate.pdf(cert),
+            media_type="application/pdf",
+            headers={"Content-Disposition": f'attachment; filename="{cert.filename}"'},
+        ),
+    )
 
 
 @router.post("/ui/devices/{device_id}/calibrations/{version}/activate")

@@ -8,6 +8,7 @@ committed) to be looked at.
 
 from __future__ import annotations
 
+import io
 import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ from typing import Any
 
 import httpx
 import orjson
+import pypdf
 import pytest
 
 from tests.conftest import upload_body
@@ -400,4 +402,23 @@ def test_reader_is_refused(chromium: Any, site: Site) -> None:
     assert response.status == 403
     assert "needs the operator role" in page.get_by_role("alert").inner_text()
     tab.shot("09-reader-refused")
+    tab.assert_no_console_errors()
+
+
+def test_reader_downloads_the_certificate(chromium: Any, site: Site) -> None:
+    tab = open_tab(chromium, site, "reader")
+    page = tab.page
+    tab.goto(f"/ui/devices/{site.device}/calibrations/2")
+    with page.expect_download() as info:
+        page.get_by_role("link", name="Certificate (PDF)").click()
+    download = info.value
+    assert download.suggested_filename == f"{site.device}-v2-certificate.pdf"
+    body = Path(download.path()).read_bytes()
+    reader = {"Authorization": f"Bearer {site.secrets['reader']}"}
+    with httpx.Client(base_url=site.url, headers=reader) as api:
+        served = api.get(f"/v1/devices/{site.device}/calibrations/2/certificate.pdf")
+        status = api.get(f"/v1/devices/{site.device}/calibrations/2").json()["status"]
+    assert body == served.content  # the API's certificate, byte for byte
+    text = pypdf.PdfReader(io.BytesIO(body)).pages[0].extract_text()
+    assert f"Film scanner 1 ({site.device}) · calibration version 2 · {status}" in text
     tab.assert_no_console_errors()

@@ -1,0 +1,45 @@
+"""The calibration page's certificate link: the API's PDF, for a signed-in browser."""
+
+from __future__ import annotations
+
+import re
+
+from fastapi.testclient import TestClient
+
+from tests.conftest import ADMIN
+from tests.ui.conftest import Browsers, Seeded, browser
+
+
+def test_the_calibration_page_links_the_certificate_and_it_is_the_apis(
+    browsers: Browsers, seeded: Seeded, client: TestClient
+) -> None:
+    base = f"/ui/devices/{seeded.device}/calibrations/2"
+    page = browsers.reader.get(base)
+    assert page.status_code == 200
+    link = re.search(
+        r'<a class="button" href="([^"]+)" download>Certificate \(PDF\)</a>', page.text
+    )
+    assert link and link.group(1) == f"{base}/certificate.pdf"
+
+    r = browsers.reader.get(link.group(1))
+    assert r.status_code == 200 and r.headers["content-type"] == "application/pdf"
+    name = f"{seeded.device}-v2-certificate.pdf"
+    assert r.headers["content-disposition"] == f'attachment; filename="{name}"'
+    served = client.get(
+        f"/v1/devices/{seeded.device}/calibrations/2/certificate.pdf", headers=ADMIN
+    )
+    assert r.content == served.content and r.headers["etag"] == served.headers["etag"]
+    again = browsers.reader.get(link.group(1), headers={"If-None-Match": r.headers["etag"]})
+    assert again.status_code == 304
+
+
+def test_the_certificate_needs_sign_in_and_a_version(
+    browsers: Browsers, seeded: Seeded, client: TestClient
+) -> None:
+    path = f"/ui/devices/{seeded.device}/calibrations/2/certificate.pdf"
+    anonymous = browser(client).get(path)
+    assert anonymous.status_code == 303
+    assert anonymous.headers["location"].startswith("/ui/signin?next=")
+    r = browsers.reader.get(f"/ui/devices/{seeded.device}/calibrations/99/certificate.pdf")
+    assert r.status_code == 404 and r.headers["content-type"].startswith("text/html")
+    assert "has no calibration version 99" in r.text
