@@ -288,12 +288,15 @@ def patch_fixed_point(
     patches: PatchTable,
     lattice: Lattice,
     *,
+    contraction: float,
     rect: FloatArray,
     domain_tol: float,
     tol: float,
     maxit: int,
 ) -> tuple[FloatArray, BoolArray, BoolArray]:
-    """x = base + T(x) by fixed-point iteration from ``base`` (the base map's image).
+    """x = base + T(x) from ``base`` (the base map's image): a Newton step, then
+    fixed-point steps until the error bound from ``contraction`` (an upper bound of
+    ‖T′‖, :func:`.models.residual.contraction_bound`) is within ``tol``.
 
     Returns x, the mask of solutions outside ``rect`` widened by ``domain_tol``, and
     the mask of points whose step is still above ``tol`` after ``maxit`` steps (those
@@ -311,6 +314,7 @@ def patch_fixed_point(
         patches.idx_y,
         float(patches.step),
         patches.coef,
+        contraction,
         rect,
         domain_tol,
         tol,

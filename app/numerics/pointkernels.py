@@ -327,6 +327,57 @@ def _patch_eval(c, s, t):  # pragma: no cover - compiled
 
 
 @njit(inline="always", cache=True)
+def _patch_eval_grad(c, s, t):  # pragma: no cover - compiled
+    """:func:`_patch_eval` and the derivatives of both outputs in s and t:
+    (x, y, ∂x/∂s, ∂x/∂t, ∂y/∂s, ∂y/∂t)."""
+    r0 = ((c[3] * s + c[2]) * s + c[1]) * s + c[0]
+    r1 = ((c[7] * s + c[6]) * s + c[5]) * s + c[4]
+    r2 = ((c[11] * s + c[10]) * s + c[9]) * s + c[8]
+    r3 = ((c[15] * s + c[14]) * s + c[13]) * s + c[12]
+    d0 = (3.0 * c[3] * s + 2.0 * c[2]) * s + c[1]
+    d1 = (3.0 * c[7] * s + 2.0 * c[6]) * s + c[5]
+    d2 = (3.0 * c[11] * s + 2.0 * c[10]) * s + c[9]
+    d3 = (3.0 * c[15] * s + 2.0 * c[14]) * s + c[13]
+    q0 = ((c[19] * s + c[18]) * s + c[17]) * s + c[16]
+    q1 = ((c[23] * s + c[22]) * s + c[21]) * s + c[20]
+    q2 = ((c[27] * s + c[26]) * s + c[25]) * s + c[24]
+    q3 = ((c[31] * s + c[30]) * s + c[29]) * s + c[28]
+    e0 = (3.0 * c[19] * s + 2.0 * c[18]) * s + c[17]
+    e1 = (3.0 * c[23] * s + 2.0 * c[22]) * s + c[21]
+    e2 = (3.0 * c[27] * s + 2.0 * c[26]) * s + c[25]
+    e3 = (3.0 * c[31] * s + 2.0 * c[30]) * s + c[29]
+    return (
+        ((r3 * t + r2) * t + r1) * t + r0,
+        ((q3 * t + q2) * t + q1) * t + q0,
+        ((d3 * t + d2) * t + d1) * t + d0,
+        (3.0 * r3 * t + 2.0 * r2) * t + r1,
+        ((e3 * t + e2) * t + e1) * t + e0,
+        (3.0 * q3 * t + 2.0 * q2) * t + q1,
+    )
+
+
+@njit(inline="always", cache=True)
+def _patch_newton(lat, idx_x, idx_y, k, coef, bx, by):  # pragma: no cover - compiled
+    """One Newton step for x = b + T(x) from x = b: b + (I − T′(b))⁻¹ T(b); b itself
+    outside the table (whose edge cells extrapolate), and where I − T′ is far from
+    the identity, so that the iteration is the plain one there."""
+    cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, bx, by)
+    if not ((s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)):
+        return bx, by
+    vx, vy, xs, xt, ys, yt = _patch_eval_grad(coef[cy, cx], s, t)
+    sx = lat[2] / (idx_x[cx + 1] - idx_x[cx])
+    sy = lat[3] / (idx_y[cy + 1] - idx_y[cy])
+    a = 1.0 - xs * sx
+    b = -xt * sy
+    c = -ys * sx
+    d = 1.0 - yt * sy
+    det = a * d - b * c
+    if det > 0.25:
+        return bx + (d * vx - b * vy) / det, by + (a * vy - c * vx) / det
+    return bx, by
+
+
+@njit(inline="always", cache=True)
 def _patch(lat, idx_x, idx_y, k, coef, x, y):  # pragma: no cover - compiled
     """The table's two outputs at the ideal-plane point (x, y)."""
     cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, x, y)
@@ -350,17 +401,23 @@ def patch_add(counter, n_blk, pts, lat, idx_x, idx_y, k, coef, out):  # pragma: 
 
 
 def patch_fixed_point(
-    counter, n_blk, base, lat, idx_x, idx_y, k, coef, rect, tol, ftol, maxit, out, ood, bad
+    counter, n_blk, base, lat, idx_x, idx_y, k, coef, lip, rect, tol, ftol, maxit, out, ood, bad
 ):  # pragma: no cover - compiled
-    """Solve x = base + T(x) by fixed-point iteration from x = base.
+    """Solve x = base + T(x): one Newton step from x = base, then fixed-point steps.
 
-    ``bad`` where the step is still above ``ftol`` (mm) after ``maxit`` steps (those
-    rows are NaN); ``ood`` where the solution leaves ``rect`` widened by ``tol``.
+    ``lip`` bounds ‖T′‖ inside the table (:func:`..models.residual.contraction_bound`),
+    so a fixed-point step s leaves an error of at most s·lip/(1 − lip) (Banach): a
+    solution is accepted when that bound is within ``ftol`` (mm) — usually after the
+    first fixed-point step, which checks the Newton step — and, outside the table or
+    for lip ≥ 1/2, when the step itself is. ``bad`` where no step met it within
+    ``maxit`` (those rows are NaN); ``ood`` where the solution leaves ``rect`` widened
+    by ``tol``.
     """
     x0 = rect[0] - tol
     x1 = rect[1] + tol
     y0 = rect[2] - tol
     y1 = rect[3] + tol
+    q = lip / (1.0 - lip) if lip < 0.5 else 1.0
     bf = base.reshape(2 * base.shape[0])
     of = out.reshape(2 * base.shape[0])
     n_pts = base.shape[0]
@@ -370,17 +427,18 @@ def patch_fixed_point(
         for n in range(lo, lo + min(BLOCK, n_pts - lo)):
             bx = bf[2 * n]
             by = bf[2 * n + 1]
-            x = bx
-            y = by
+            x, y = _patch_newton(lat, idx_x, idx_y, k, coef, bx, by)
             ok = False
             for _ in range(maxit):
-                dx, dy = _patch(lat, idx_x, idx_y, k, coef, x, y)
+                cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, x, y)
+                dx, dy = _patch_eval(coef[cy, cx], s, t)
                 nx = bx + dx
                 ny = by + dy
                 step = max(abs(nx - x), abs(ny - y))
+                inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
                 x = nx
                 y = ny
-                if step <= ftol:
+                if step * (q if inside else 1.0) <= ftol:
                     ok = True
                     break
             if ok:

@@ -41,6 +41,34 @@ def test_forward_solves_the_fixed_point_equation() -> None:
     assert np.abs(one_step - x).max() > 1e-3  # > 1 µm: one step is not enough
 
 
+@pytest.mark.parametrize("base", ["poly", "radial"])
+def test_the_spline_forward_solves_its_equation_within_the_tolerance(base: str) -> None:
+    """Newton's first step and the contraction bound (a stop one step earlier than
+    the plain iteration) still solve x = B(u) + T(x) to the fixed-point tolerance,
+    and the bound is above ‖T′‖ sampled densely by central differences."""
+    plate = Plate(13, 17, 10.0, 10.0)
+    sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate), noise_um=0.5, seed=6)
+    data = node_data(sim)
+    model = fit_combined(data, 3, "legendre", 1, "lsq", base=base, interpolant="spline")
+    xy = points_on_plate(plate, 5000, seed=7)
+    uv = model.inverse(xy, exact=True).points
+    x = model.forward(uv).points
+    p = model.forward_base(uv)
+    d = np.zeros_like(x)
+    model.forward_table.add_to(model.lattice, x, d)
+    assert np.abs(x - (p + d)).max() <= model._fixed_point_tol
+    assert_allclose(x, xy, rtol=0, atol=1e-9)
+    h = 1e-4
+    grad = []
+    for shift in ([h, 0.0], [0.0, h]):
+        hi, lo = np.zeros_like(xy), np.zeros_like(xy)
+        model.forward_table.add_to(model.lattice, xy + shift, hi)
+        model.forward_table.add_to(model.lattice, xy - np.array(shift), lo)
+        grad.append((hi - lo) / (2 * h))
+    sampled = np.sqrt(sum(np.sum(g**2, axis=1) for g in grad)).max()
+    assert sampled <= model._contraction < 50 * sampled
+
+
 def test_inverse_is_polynomial_plus_table(scanner) -> None:
     model = fit_combined(node_data(scanner), 3, "chebyshev", 2, "lsq")
     xy = points_on_plate(scanner.plate, 100, seed=6)

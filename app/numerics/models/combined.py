@@ -33,7 +33,13 @@ from .base import (
     outline_margin,
 )
 from .radial import RadialMap, fit_radial_map
-from .residual import PatchTable, ResidualTable, build_residual_table, spline_table
+from .residual import (
+    PatchTable,
+    ResidualTable,
+    build_residual_table,
+    contraction_bound,
+    spline_table,
+)
 
 BaseMap = Poly2D | RadialMap
 ResidualMap = ResidualTable | PatchTable
@@ -74,6 +80,7 @@ class CombinedModel(CalibrationModel):
     _rect: FloatArray = field(init=False, repr=False)
     _orient: float = field(init=False, repr=False)
     _patches: PatchTable | None = field(init=False, repr=False)
+    _contraction: float = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         rect = self.lattice.rect
@@ -85,6 +92,8 @@ class CombinedModel(CalibrationModel):
         if not self.is_1986:
             patches = PatchTable.of_bilinear(table) if isinstance(table, ResidualTable) else table
         object.__setattr__(self, "_patches", patches)
+        lip = 0.0 if patches is None else contraction_bound(patches, self.lattice)
+        object.__setattr__(self, "_contraction", lip)
 
     @property
     def is_1986(self) -> bool:
@@ -129,6 +138,7 @@ class CombinedModel(CalibrationModel):
                 self.forward_base(pts),
                 self._patches,
                 self.lattice,
+                contraction=self._contraction,
                 rect=self._rect,
                 domain_tol=self._dom_tol,
                 tol=self._fixed_point_tol,

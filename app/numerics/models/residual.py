@@ -252,6 +252,22 @@ class PatchTable:
         )
 
 
+def contraction_bound(patches: PatchTable, lattice: Lattice) -> float:
+    """An upper bound of ‖T′‖ (the Jacobian's Frobenius norm, mm/mm) of a patch table
+    over its cells: per cell and output, |∂/∂s| ≤ Σ α|c_αβ| and |∂/∂t| ≤ Σ β|c_αβ| on
+    [0, 1]², scaled by the cell's width. The forward fixed point is a contraction
+    with this rate, which bounds its error by its last step (see
+    ``pointkernels.patch_fixed_point``)."""
+    c = patches.coef.reshape(*patches.coef.shape[:2], 2, 4, 4)  # (…, output, β, α)
+    power = np.arange(4.0)
+    d_s = np.abs(c * power[None, None, None, None, :]).sum(axis=(3, 4))
+    d_t = np.abs(c * power[None, None, None, :, None]).sum(axis=(3, 4))
+    width_x = np.diff(patches.idx_x)[None, :, None] * lattice.step_x
+    width_y = np.diff(patches.idx_y)[:, None, None] * lattice.step_y
+    norm = np.sqrt(((d_s / width_x) ** 2 + (d_t / width_y) ** 2).sum(axis=2))
+    return float(norm.max()) if norm.size else 0.0
+
+
 #: Smoothing parameters tried by generalised cross-validation (log-spaced).
 GCV_LAMBDAS = np.logspace(-4.0, 8.0, 49)
 CG_TOL, CG_MAXIT = 1e-12, 200
