@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import csv
+import io
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import pypdf
 import pytest
 from calib_client import Client, load_model
 from numpy.testing import assert_allclose, assert_array_equal
@@ -145,10 +147,25 @@ def test_lab_workflow(server: Server, keys: dict[str, str], device_id: str, tmp_
         served = api.inverse(device_id, xy[::97], version=1).points
     assert_allclose(dense[..., 2:].reshape(-1, 2)[::97], served, rtol=0, atol=1e-9)
 
+    # the certificate, as the service renders it
+    run = calib(server, reader, "export", device_id, "1", "--as", "pdf", cwd=tmp_path)
+    target = tmp_path / f"{device_id}-v1.pdf"
+    body = target.read_bytes()
+    assert run.stdout == f"certificate of version 1 ({len(body):,} bytes) → {target.name}\n"
+    with Client(server.url, key=reader) as api:
+        assert api.certificate(device_id, 1) == body
+    text = pypdf.PdfReader(io.BytesIO(body)).pages[0].extract_text()
+    assert f"({device_id}) · calibration version 1 · active" in text
+    assert f"{cal['summary']['forward']['s_R_cv']:.3f}" in text
+
 
 def test_errors(server: Server, keys: dict[str, str], tmp_path: Path) -> None:
     run = calib(server, keys["reader"], "history", "no-such-device", cwd=tmp_path, expect=1)
     assert run.stderr == "calib: 404: device 'no-such-device' does not exist\n"
+    run = calib(server, keys["reader"], "export", "no-such-device", "1", "--as", "pdf",
+                cwd=tmp_path, expect=1)  # fmt: skip
+    assert run.stderr == "calib: 404: device 'no-such-device' does not exist\n"
+    assert not (tmp_path / "no-such-device-v1.pdf").exists()
     run = calib(server, None, "history", "no-such-device", cwd=tmp_path, expect=1)
     assert run.stderr.startswith("calib: 401: ")
     (tmp_path / "odd.f64").write_bytes(b"\0" * 24)

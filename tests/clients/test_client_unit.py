@@ -198,3 +198,26 @@ def test_retries_on_unavailable_then_typed_errors() -> None:
         "<h1>Bad Gateway</h1>",
         [],
     )
+
+
+def test_certificate_asks_for_the_pdf_and_returns_its_bytes() -> None:
+    seen: list[httpx.Request] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        if request.url.path.endswith("/9/certificate.pdf"):
+            return problem(404, "device 'scanner 2' has no calibration version 9")
+        return httpx.Response(
+            200, content=b"%PDF-1.4 body", headers={"Content-Type": "application/pdf"}
+        )
+
+    with Client("http://svc", transport=httpx.MockTransport(handler)) as api:
+        assert api.certificate("scanner 2", 3) == b"%PDF-1.4 body"
+        with pytest.raises(ApiError) as info:
+            api.certificate("scanner 2", 9)
+    assert seen[0].url.raw_path == b"/v1/devices/scanner%202/calibrations/3/certificate.pdf"
+    assert seen[0].headers["accept"] == "application/pdf"
+    assert (info.value.status, info.value.detail) == (
+        404,
+        "device 'scanner 2' has no calibration version 9",
+    )

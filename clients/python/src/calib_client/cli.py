@@ -10,6 +10,7 @@ The service's address and key come from ``--url`` / ``--key`` or the environment
     calib transform scanner-2 points.f64 xy.npy --at 2025-03-01T12:00:00Z
     calib export scanner-2 3 --as csv -o residuals-v3.csv
     calib export scanner-2 3 --as npy -o map-v3.npy
+    calib export scanner-2 3 --as pdf -o certificate-v3.pdf
 
 Exit status 0 on success, 1 when the service refuses (its problem details on stderr),
 2 for a wrong command line or an unreadable file.
@@ -385,10 +386,15 @@ def dense_map(document: dict[str, Any], plate: dict[str, Any], density: int) -> 
 
 
 def cmd_export(api: Client, args: argparse.Namespace, out: TextIO) -> None:
+    target = Path(args.output or f"{args.device}-v{args.version}.{args.as_}")
+    if args.as_ == "pdf":
+        body = api.certificate(args.device, args.version)
+        target.write_bytes(body)
+        out.write(f"certificate of version {args.version} ({len(body):,} bytes) → {target}\n")
+        return
     path = f"/v1/devices/{args.device}/calibrations/{int(args.version)}"
     cal = api.get_json(path)
     plate = api.get_json(f"/v1/devices/{args.device}/grids/{cal['grid_id']}")["plate"]
-    target = Path(args.output or f"{args.device}-v{args.version}.{args.as_}")
     if args.as_ == "csv":
         header, lines = residual_table(cal, plate)
         with target.open("w", newline="") as f:
@@ -459,10 +465,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--uncertainty", action="store_true", help="add s_x, s_y columns")
     p.set_defaults(run=cmd_transform)
 
-    p = sub.add_parser("export", help="residual tables (.csv) or a dense map (.npy)")
+    p = sub.add_parser(
+        "export", help="residual tables (.csv), a dense map (.npy) or the certificate (.pdf)"
+    )
     p.add_argument("device")
     p.add_argument("version", type=int)
-    p.add_argument("--as", dest="as_", choices=("csv", "npy"), required=True)
+    p.add_argument("--as", dest="as_", choices=("csv", "npy", "pdf"), required=True)
     p.add_argument("-o", "--output")
     p.add_argument("--density", type=int, default=4, help="npy: lattice refinement (4)")
     p.set_defaults(run=cmd_export)

@@ -307,6 +307,14 @@ class Client:
         ).json()
         return result
 
+    def certificate(self, device_id: str, version: int) -> bytes:
+        """The calibration certificate of a version: PDF bytes, to file or print."""
+        return self._request(
+            "GET",
+            f"/v1/devices/{_seg(device_id)}/calibrations/{int(version)}/certificate.pdf",
+            headers={"Accept": "application/pdf"},
+        ).content
+
     # ------------------------------------------------------------------ transforms
 
     def forward(
