@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import threading
-from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -33,6 +31,7 @@ from sqlalchemy.orm import Session
 from app.auth.models import ApiKey
 from app.calibrations import service
 from app.calibrations.models import Activation
+from app.core.caching import RenderCache
 from app.devices import service as devices
 from app.grids.models import Grid
 from app.plots import plot_pixels, render_pdf
@@ -201,23 +200,14 @@ def gather(session: Session, device_id: str, version: int) -> Certificate:
     )
 
 
-_cache: OrderedDict[str, bytes] = OrderedDict()
-_cache_lock = threading.Lock()
+#: Keyed by the ETag, which names everything shown: an entry is never stale, so one cache
+#: serves every application in the process.
+_cache: RenderCache[bytes] = RenderCache(CACHE_SIZE)
 
 
 def pdf(cert: Certificate) -> bytes:
     """The certificate as PDF bytes, rendered once per record and process."""
-    with _cache_lock:
-        body = _cache.get(cert.etag)
-        if body is not None:
-            _cache.move_to_end(cert.etag)
-            return body
-    body = render(cert)
-    with _cache_lock:
-        _cache[cert.etag] = body
-        while len(_cache) > CACHE_SIZE:
-            _cache.popitem(last=False)
-    return body
+    return _cache.get_or_render(cert.etag, lambda: render(cert))
 
 
 def render(cert: Certificate) -> bytes:
