@@ -33,6 +33,7 @@ from .methods import fit_model
 from .models import CalibrationModel
 from .models.radial import fit_radial_map
 from .params import FitParams
+from .plate import Measurement
 from .poly import Window
 from .report import UM_PER_MM, figures
 
@@ -187,4 +188,49 @@ def _refit(data: NodeData, params: FitParams) -> CrossValidation:
     return CrossValidation(fwd, inv, rows, cols, "refit", data.shape)
 
 
-__all__ = ["CalibrationError", "CrossValidation", "cross_validate", "fold_ids", "scheme"]
+#: A plate read more often is cut into this many groups of repetitions.
+MAX_REPETITION_FOLDS = 10
+
+
+def repetition_groups(repetitions: int) -> list[list[int]]:
+    """The repetitions held out together: one each, or every k-th of k groups."""
+    k = min(repetitions, MAX_REPETITION_FOLDS)
+    return [list(range(g, repetitions, k)) for g in range(k)]
+
+
+def repetition_errors(measurement: Measurement, params: FitParams) -> FloatArray:
+    """(rows, cols) mean squared forward error, µm², with whole repetitions held out.
+
+    Each fold fits on the means of the other repetitions — every node present, the
+    plate as dense as the calibration's — and judges |x − f(u_held)| at every node
+    against the mean of the held-out readings (which carries their noise, the same
+    for every candidate). NaN where a node has no held-out reading. Node folds leave
+    a gap two steps wide around the held-out node instead, where an interpolating
+    candidate is judged at half the density it will be used at.
+    """
+    X = NodeData.of_measurement(measurement, params.weights).lattice.nodes()
+    total = np.zeros(X.shape[:2])
+    count = np.zeros(X.shape[:2])
+    for group in repetition_groups(measurement.repetitions):
+        train = Measurement(measurement.plate, np.delete(measurement.samples, group, axis=0))
+        model = fit_model(NodeData.of_measurement(train, params.weights), params)
+        readings = measurement.samples[group]
+        seen = np.asarray(np.isfinite(readings).all(axis=-1))
+        n_seen = seen.sum(axis=0)
+        ok: NDArray[np.bool_] = n_seen > 0
+        held = np.where(seen[..., None], readings, 0.0).sum(axis=0)[ok] / n_seen[ok][:, None]
+        err = (X[ok] - model.forward(held).points) * UM_PER_MM
+        total[ok] += np.sum(err**2, axis=1)
+        count[ok] += 1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / count, np.nan)
+
+
+__all__ = [
+    "CalibrationError",
+    "CrossValidation",
+    "cross_validate",
+    "fold_ids",
+    "repetition_errors",
+    "scheme",
+]

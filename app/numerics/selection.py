@@ -6,27 +6,33 @@ small plates and 10 folds on large ones). The best candidate has the lowest
 cross-validated forward s_R. Another candidate counts as tied with it when their
 difference is within the cross-validation's own standard error — the paired
 difference of the per-node squared errors, whose mean must exceed its standard
-error for the best to count as better — and among tied candidates the simplest
-wins (:func:`complexity`: the number of fitted parameters, then the order listed),
-so the choice is deterministic and never rewards a flexible model for noise.
+error for the best to count as better. On a plate read more than once, tied
+candidates are then judged against held-out repetitions at full density
+(:func:`.crossval.repetition_errors`), which node folds cannot do for a residual
+map; among those within that check's standard error of its best — or among all
+tied candidates on a plate read once — the simplest wins (:func:`complexity`: the
+number of fitted parameters, then the order listed), so the choice is
+deterministic and never rewards a flexible model for noise.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .bases import n_terms
-from .crossval import CrossValidation, cross_validate, scheme
+from .crossval import CrossValidation, cross_validate, repetition_errors, scheme
 from .errors import CalibrationError, ParameterError
 from .lattice import NodeData
 from .methods import fit_model
 from .params import FitParams
 from .plate import Measurement
+from .poly import FloatArray
 from .report import UM_PER_MM, figures
 
 SPEED_POINTS = 50_000
@@ -44,7 +50,10 @@ CANDIDATE_KEYS = (
 )
 TIE_RULE = (
     "tied with the best when the mean paired difference of squared held-out errors "
-    "is within its standard error; the simplest tied candidate wins"
+    "is within its standard error; among tied candidates, on a plate read more than "
+    "once, the lowest error against held-out repetitions (fitted at full density on "
+    "the others; candidates within its standard error of it are tied again), and the "
+    "simplest of those wins"
 )
 
 
@@ -193,7 +202,7 @@ def _selection(
         row, cv = _evaluate(p, data)
         rows_out.append({**row, "index": i, "complexity": complexity(p, n)})
         cvs.append(cv)
-    best = _best(rows_out, cvs)
+    best = _best(rows_out, cvs, _tie_break(measurement, resolved, rows_out))
     table = {
         "scheme": scheme(n),
         "nodes": n,
@@ -207,7 +216,52 @@ def _selection(
     return table, None if best is None else cvs[best]
 
 
-def _best(rows: list[dict[str, Any]], cvs: list[CrossValidation | None]) -> int | None:
+TieBreak = Callable[[list[int]], int]
+
+
+def _simplest(rows: list[dict[str, Any]], among: list[int]) -> int:
+    return min(among, key=lambda i: (rows[i]["complexity"], i))
+
+
+def _tie_break(
+    measurement: Measurement, resolved: list[FitParams], rows: list[dict[str, Any]]
+) -> TieBreak:
+    """How tied candidates are told apart: by held-out repetitions where the plate has
+    them (else, and among candidates those tie too, the simplest wins)."""
+    if measurement.repetitions < 2:
+        return lambda tied: _simplest(rows, tied)
+
+    def by_repetitions(tied: list[int]) -> int:
+        if len(tied) < 2:
+            return tied[0]
+        errors: dict[int, FloatArray] = {}
+        for i in tied:
+            try:
+                errors[i] = repetition_errors(measurement, resolved[i])
+            except CalibrationError:
+                continue
+        common = np.logical_and.reduce([np.isfinite(e) for e in errors.values()])
+        if len(errors) < 2 or common.sum() < 2:
+            return _simplest(rows, tied)
+        sq = {i: e[common] for i, e in errors.items()}
+        for i, e in sq.items():
+            rows[i]["repetition_check"] = {"s_R": math.sqrt(float(np.mean(e))), "nodes": e.size}
+        lowest = min(sq, key=lambda i: (float(np.mean(sq[i])), i))
+        return _simplest(rows, [i for i in sq if _within_se(sq[i] - sq[lowest])])
+
+    return by_repetitions
+
+
+def _within_se(d: FloatArray) -> bool:
+    """The mean paired difference is within its standard error (0 for itself)."""
+    if not np.isfinite(d).all() or d.size < 2:
+        return False
+    return float(d.mean()) <= float(d.std(ddof=1)) / math.sqrt(d.size)
+
+
+def _best(
+    rows: list[dict[str, Any]], cvs: list[CrossValidation | None], tie_break: TieBreak
+) -> int | None:
     ok = [i for i, cv in enumerate(cvs) if cv is not None and _finite_cv(rows[i])]
     if not ok:
         return None
@@ -216,15 +270,11 @@ def _best(rows: list[dict[str, Any]], cvs: list[CrossValidation | None]) -> int 
     tied = []
     for i in ok:
         d = cvs[i].squared_forward - best_sq  # type: ignore[union-attr]
-        tie = i == lowest or (
-            np.isfinite(d).all()
-            and d.size > 1
-            and float(d.mean()) <= float(d.std(ddof=1)) / math.sqrt(d.size)
-        )
+        tie = i == lowest or _within_se(d)
         rows[i]["tied_with_best"] = bool(tie)
         if tie:
             tied.append(i)
-    return min(tied, key=lambda i: (rows[i]["complexity"], i))
+    return tie_break(tied)
 
 
 def _finite_cv(row: dict[str, Any]) -> bool:

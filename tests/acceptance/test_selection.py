@@ -36,6 +36,20 @@ def _tied_and_chosen(table: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[
     return [c for c in ok if c["tied_with_best"]], chosen
 
 
+def _broken_tie(tied: list[dict[str, Any]], chosen: dict[str, Any]) -> None:
+    """A repeated plate breaks ties by held-out repetitions: the chosen is no worse
+    there than the best of the tied by more than its standard error (≤ 10 % here),
+    and no simpler tied candidate is better there."""
+    if len(tied) == 1:
+        assert tied == [chosen]
+        return
+    assert all("repetition_check" in c for c in tied), tied
+    rep = {c["label"]: c["repetition_check"]["s_R"] for c in tied}
+    assert rep[chosen["label"]] <= 1.1 * min(rep.values())
+    simpler = [c for c in tied if c["complexity"] < chosen["complexity"]]
+    assert all(rep[c["label"]] >= rep[chosen["label"]] for c in simpler)
+
+
 def test_selection_shows_overfitting_on_a_small_plate(
     admin: Api, operator: Api, dev_id: str
 ) -> None:
@@ -69,11 +83,12 @@ def test_selection_shows_overfitting_on_a_small_plate(
     k = int(np.argmin(held_sr))
     assert 0 < k < len(held_sr) - 1, held_sr
     assert held_sr[-1] > 1.05 * held_sr[k], held_sr
-    # best: the simplest candidate tied (within the CV's standard error) with the lowest
+    # best: among the candidates tied (within the CV's standard error) with the lowest,
+    # the one the held-out repetitions prefer
     tied, chosen = _tied_and_chosen(table)
     lowest = min((c for c in cands if not c.get("error")), key=lambda c: c["cv"]["forward"]["s_R"])
     assert lowest in tied and chosen in tied
-    assert chosen["complexity"] == min(c["complexity"] for c in tied)
+    _broken_tie(tied, chosen)
 
 
 def test_selection_figures_match_an_independent_cross_validation(admin: Api, dev_id: str) -> None:
@@ -121,7 +136,7 @@ def test_auto_picks_a_selection_best_and_records_the_resolved_method(
     assert cal["method"] == chosen["params"]["method"]
     assert cal["params"]["method"] == cal["method"]
     assert all(cal["params"][k] == v for k, v in chosen["params"].items()), (cal, chosen)
-    assert chosen["complexity"] == min(c["complexity"] for c in tied)
+    _broken_tie(tied, chosen)
     # the calibration's cross-validated headline figures are the chosen row's
     assert cal["summary"]["forward"]["s_R_cv"] == pytest.approx(chosen["cv"]["forward"]["s_R"])
     # default candidate set covers every method, poly degrees 1–7, radial 1–4 terms

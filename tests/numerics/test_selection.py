@@ -4,11 +4,13 @@ import itertools
 
 import numpy as np
 import pytest
+from numpy.testing import assert_allclose
 
+from app.numerics.crossval import repetition_errors
 from app.numerics.errors import ParameterError
 from app.numerics.fit import fit, fit_model
 from app.numerics.params import FitParams
-from app.numerics.plate import Plate
+from app.numerics.plate import Measurement, Plate
 from app.numerics.selection import selection_table
 from app.numerics.simulate import Bump, SimulatedDevice, simulate_plate
 
@@ -100,9 +102,14 @@ def test_table_reports_every_figure_and_the_best(bump_device) -> None:
         assert row["points_per_s"] > 1e5
     best = next(r for r in table["candidates"] if r["label"] == table["best"]["label"])
     assert best["tied_with_best"] and best["error"] is None
-    # the simplest of the candidates tied with the lowest cross-validated s_R
+    # among the candidates tied with the lowest cross-validated s_R, the repetitions
+    # decide: none of them is clearly better against held-out readings than the chosen,
+    # and none simpler is as good
     tied = [r for r in table["candidates"] if r["error"] is None and r["tied_with_best"]]
-    assert best["complexity"] == min(r["complexity"] for r in tied)
+    assert all("repetition_check" in r for r in tied) or len(tied) == 1
+    if len(tied) > 1:
+        lowest = min(r["repetition_check"]["s_R"] for r in tied)
+        assert best["repetition_check"]["s_R"] <= 1.1 * lowest
 
 
 def test_selection_is_deterministic(bump_device) -> None:
@@ -154,3 +161,52 @@ def test_bad_candidates(bump_device, cands, message) -> None:
     with pytest.raises(ParameterError) as err:
         selection_table(bump_device.measurement, FitParams(), cands)
     assert err.value.message == message
+
+
+def _cubic_design(uv: np.ndarray, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
+    s, t = ((uv - centre) / half).T
+    return np.stack([s**i * t**j for i in range(4) for j in range(4 - i)], axis=1)
+
+
+def test_repetition_errors_equal_an_independent_computation() -> None:
+    """Hold out each repetition, fit a cubic by plain least squares on the means of the
+    others, judge it against the held-out reading at every node."""
+    plate = Plate(7, 8, 10.0, 10.0)
+    sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate), repetitions=3, seed=5)
+    samples = np.array(sim.measurement.samples)
+    samples[0, 2, 2] = np.nan  # one reading missing: that fold does not judge the node
+    got = repetition_errors(Measurement(plate, samples), FitParams(method="poly", degree=3))
+    ideal = node_data(sim).lattice.nodes().reshape(-1, 2)
+    total, count = np.zeros(56), np.zeros(56)
+    for r in range(3):
+        train = np.nanmean(np.delete(samples, r, axis=0), axis=0).reshape(-1, 2)
+        c, h = train.mean(axis=0), np.ptp(train, axis=0) / 2
+        coef = np.linalg.lstsq(_cubic_design(train, c, h), ideal, rcond=None)[0]
+        held = samples[r].reshape(-1, 2)
+        ok = np.isfinite(held).all(axis=1)
+        err = (ideal[ok] - _cubic_design(held[ok], c, h) @ coef) * 1e3
+        total[ok] += np.sum(err**2, axis=1)
+        count[ok] += 1
+    assert_allclose(got.ravel(), total / count, rtol=1e-7)
+
+
+def test_on_a_repeated_plate_the_repetitions_break_ties() -> None:
+    """Film scanner 9 × 9, ripples 2.5 steps long, read 5 times: held-out nodes cannot
+    tell a lens model from a residual map that follows the ripples (tied), held-out
+    repetitions can; read once, the simplest tied candidate wins."""
+    plate = Plate(9, 9, 20.0, 20.0)
+    device = SimulatedDevice.film_scanner(plate)
+    xy = points_on_plate(plate, 20_000, seed=2)
+    uv = device.distort(xy)
+    errors = {}
+    for reps in (5, 1):
+        sim = simulate_plate(plate, device, repetitions=reps, noise_um=1.0, seed=14)
+        result = fit(sim.measurement, FitParams(method="auto"))
+        rows = result.report["selection"]["candidates"]
+        tied = [r for r in rows if r["tied_with_best"]]
+        assert len(tied) > 1
+        assert all(("repetition_check" in r) == (reps > 1) for r in tied)
+        err = np.hypot(*(result.model.forward(uv).points - xy).T) * 1e3
+        errors[reps] = (result.params.method, float(np.sqrt(np.mean(err**2))))
+    assert errors[5][0] == "combined" and errors[5][1] < 1.5  # measured 1.06 µm
+    assert errors[1][0] == "radial" and errors[1][1] > 2.0  # the simplest: 2.4 µm
