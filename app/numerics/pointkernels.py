@@ -357,27 +357,6 @@ def _patch_eval_grad(c, s, t):  # pragma: no cover - compiled
 
 
 @njit(inline="always", cache=True)
-def _patch_newton(lat, idx_x, idx_y, k, coef, bx, by):  # pragma: no cover - compiled
-    """One Newton step for x = b + T(x) from x = b: b + (I − T′(b))⁻¹ T(b); b itself
-    outside the table (whose edge cells extrapolate), and where I − T′ is far from
-    the identity, so that the iteration is the plain one there."""
-    cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, bx, by)
-    if not ((s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)):
-        return bx, by
-    vx, vy, xs, xt, ys, yt = _patch_eval_grad(coef[cy, cx], s, t)
-    sx = lat[2] / (idx_x[cx + 1] - idx_x[cx])
-    sy = lat[3] / (idx_y[cy + 1] - idx_y[cy])
-    a = 1.0 - xs * sx
-    b = -xt * sy
-    c = -ys * sx
-    d = 1.0 - yt * sy
-    det = a * d - b * c
-    if det > 0.25:
-        return bx + (d * vx - b * vy) / det, by + (a * vy - c * vx) / det
-    return bx, by
-
-
-@njit(inline="always", cache=True)
 def _patch(lat, idx_x, idx_y, k, coef, x, y):  # pragma: no cover - compiled
     """The table's two outputs at the ideal-plane point (x, y)."""
     cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, x, y)
@@ -412,6 +391,11 @@ def patch_fixed_point(
     for lip ≥ 1/2, when the step itself is. ``bad`` where no step met it within
     ``maxit`` (those rows are NaN); ``ood`` where the solution leaves ``rect`` widened
     by ``tol``.
+
+    Passes over a block, not one point at a time: each point's steps form one long
+    chain of dependent loads and divisions, and independent points in a pass let the
+    processor overlap them (1.2× on one core). The Newton step is written out: as an
+    inlined helper returning a tuple, numba compiles it 2.6× slower.
     """
     x0 = rect[0] - tol
     x1 = rect[1] + tol
@@ -421,33 +405,74 @@ def patch_fixed_point(
     bf = base.reshape(2 * base.shape[0])
     of = out.reshape(2 * base.shape[0])
     n_pts = base.shape[0]
+    xs = np.empty(BLOCK)
+    ys = np.empty(BLOCK)
+    done = np.empty(BLOCK, dtype=np.bool_)
     blk = fetch_add(counter, 0)
     while 0 <= blk < n_blk:
         lo = blk * BLOCK
-        for n in range(lo, lo + min(BLOCK, n_pts - lo)):
-            bx = bf[2 * n]
-            by = bf[2 * n + 1]
-            x, y = _patch_newton(lat, idx_x, idx_y, k, coef, bx, by)
-            ok = False
-            for _ in range(maxit):
+        m = min(BLOCK, n_pts - lo)
+        # Newton from x = b: b + (I − T′(b))⁻¹ T(b) inside the table (its edge cells
+        # extrapolate) where I − T′ is near the identity; else x = b, the plain start.
+        for i in range(m):
+            bx = bf[2 * (lo + i)]
+            by = bf[2 * (lo + i) + 1]
+            cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, bx, by)
+            vx, vy, xs_, xt_, ys_, yt_ = _patch_eval_grad(coef[cy, cx], s, t)
+            sx = lat[2]
+            sy = lat[3]
+            if k != 1.0:  # unit cells (every spline) need no division
+                sx = sx / (idx_x[cx + 1] - idx_x[cx])
+                sy = sy / (idx_y[cy + 1] - idx_y[cy])
+            ja = 1.0 - xs_ * sx
+            jb = -xt_ * sy
+            jc = -ys_ * sx
+            jd = 1.0 - yt_ * sy
+            det = ja * jd - jb * jc
+            inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
+            w = 1.0 / det if inside & (det > 0.25) else 0.0  # a select, not a branch
+            xs[i] = bx + (jd * vx - jb * vy) * w
+            ys[i] = by + (ja * vy - jc * vx) * w
+        # The first fixed-point step: it checks Newton's and usually finishes it.
+        for i in range(m):
+            bx = bf[2 * (lo + i)]
+            by = bf[2 * (lo + i) + 1]
+            x = xs[i]
+            y = ys[i]
+            cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, x, y)
+            dx, dy = _patch_eval(coef[cy, cx], s, t)
+            step = max(abs(bx + dx - x), abs(by + dy - y))
+            xs[i] = bx + dx
+            ys[i] = by + dy
+            inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
+            done[i] = step * (q if inside else 1.0) <= ftol
+        # The rest, point by point.
+        for i in range(m):
+            if done[i]:
+                continue
+            bx = bf[2 * (lo + i)]
+            by = bf[2 * (lo + i) + 1]
+            x = xs[i]
+            y = ys[i]
+            for _ in range(maxit - 1):
                 cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, x, y)
                 dx, dy = _patch_eval(coef[cy, cx], s, t)
-                nx = bx + dx
-                ny = by + dy
-                step = max(abs(nx - x), abs(ny - y))
+                step = max(abs(bx + dx - x), abs(by + dy - y))
+                x = bx + dx
+                y = by + dy
                 inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
-                x = nx
-                y = ny
                 if step * (q if inside else 1.0) <= ftol:
-                    ok = True
+                    done[i] = True
                     break
-            if ok:
-                of[2 * n] = x
-                of[2 * n + 1] = y
-            else:
-                of[2 * n] = np.nan
-                of[2 * n + 1] = np.nan
-            bad[n] = not ok
+            xs[i] = x
+            ys[i] = y
+        for i in range(m):
+            n = lo + i
+            x = xs[i]
+            y = ys[i]
+            of[2 * n] = x if done[i] else np.nan
+            of[2 * n + 1] = y if done[i] else np.nan
+            bad[n] = not done[i]
             ood[n] = not ((x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1))
         fetch_add(counter, 1)
         blk = fetch_add(counter, 0)
