@@ -352,7 +352,8 @@ class GridSmoother:
         missing = valid.size - n
         if 0 < missing <= FEW_MISSING * valid.size:
             # Less the few missing nodes' share: the fit at those nodes only, not on
-            # the whole lattice for every λ (the sums agree to ~1e-12 relative, near interpolation; to ~1e-14 where GCV chooses).
+            # the whole lattice for every λ (the sums agree to ~1e-14 relative where GCV
+            # chooses, ~1e-12 near interpolation).
             i, j = np.nonzero(~valid)
             fitted = np.einsum(
                 "lkb,kb->lk", np.einsum("ka,lab->lkb", self.Vy[i], gains * coeffs), self.Vx[j]
