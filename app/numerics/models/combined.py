@@ -159,7 +159,9 @@ class CombinedModel(CalibrationModel):
         correction = np.zeros_like(pts)
         self.forward_table.add_to(self.lattice, pts, correction)
         targets -= correction
-        start = self._inverse_fit(pts).points
+        # From the fitted inverse's base alone: its residual map would cost a table
+        # lookup to save Newton about one step, which costs less (1.3× overall).
+        start = self.inverse_base(pts)
         out, bad = solve_base(self.forward_base, targets, start, self._orient)
         return TransformResult(out, self._inverse_domain(pts), bad)
 

@@ -4,7 +4,7 @@ The base is a polynomial (``"base": "poly"``, the 1986 method) or a Brown–Conr
 map (``"radial"``); the residual maps are bilinear tables every k nodes
 (``"residual_interpolant": "bilinear"``) or bicubic patches (``"spline"``).
 Forward: x = B(u) + D(x), solved by fixed-point iteration from x = B(u). Inverse:
-u = B'(x) + E(x); exact inverse: Newton on B(u) = x − D(x).
+u = B'(x) + E(x); exact inverse: Newton on B(u) = x − D(x) from u = B'(x).
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ class CombinedEvaluator:
 
     def inverse_exact(self, pts: FloatArray) -> Evaluation:
         targets = pts - self.forward_table(self.lattice, pts)
-        start = self.inverse_fit(pts).points
+        start = self.inverse_base(pts)
         out, bad = solve_base(self.forward_base, targets, start, self.solver)
         ood = outside_rect(pts, self.lattice.rect, self.lattice.domain_tolerance)
         return Evaluation(out, ood, bad)
