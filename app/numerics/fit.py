@@ -35,6 +35,7 @@ from .uncertainty import (
     find_outliers,
     reading_noise,
     reference_params,
+    smoothing_scope,
     uncertainty_of,
 )
 
@@ -118,7 +119,7 @@ def fit(
     """
     # A small least-squares problem: BLAS threads only add contention (100× slower
     # when the other core is busy), so the whole fit runs single-threaded.
-    with _blas_controller().limit(limits=1, user_api="blas"):
+    with _blas_controller().limit(limits=1, user_api="blas"), smoothing_scope():
         return _fit(measurement, params, stability)
 
 
@@ -146,33 +147,33 @@ def _fit(
         if best is None:
             raise EstimationError("auto: no candidate method could be fitted on this plate")
         params = params.replace(**best["params"])
-    t0 = time.perf_counter()
-    model = fit_model(data, params)
-    fit_time = time.perf_counter() - t0
-    if cv is None:
-        try:
-            cv = cross_validate(data, params)
-        except CalibrationError as exc:  # a fold without enough nodes for the method
-            cv = exc
     outliers: list[Outlier] = []
     n_nodes = int(data.valid.sum())
     outlier_cap = int(params.max_outlier_fraction * n_nodes) + 1
-    if params.outliers != "keep" and isinstance(cv, CrossValidation):
-        tester = reference_params(params, data)
+    tester = reference_params(params, data)
+    # A method that is its own reference (poly, radial) is tested before it is
+    # cross-validated: the test needs no cross-validation on every node, and the
+    # calibration none there if the crosses found are rejected. Any other method's
+    # cross-validation comes first: without it there is no test.
+    if cv is None and tester != params:
+        cv = _cross_validate(data, params)
+    if params.outliers != "keep" and not isinstance(cv, CalibrationError):
         try:
-            test_cv = cv if tester == params else cross_validate(data, tester)
-            outliers, cleaned, _ = find_outliers(data, tester, test_cv, outlier_cap)
+            outliers, cleaned, cleaned_cv = find_outliers(data, tester, outlier_cap)
         except CalibrationError:  # the reference cannot be fitted: nothing to test with
             outliers = []
         if outliers and params.outliers == "reject":
-            t0 = time.perf_counter()
             data = cleaned
-            model = fit_model(data, params)
-            fit_time += time.perf_counter() - t0
-            try:
-                cv = cross_validate(data, params)
-            except CalibrationError as exc:
-                cv = exc
+            # The test's last cross-validation is the calibration's own when the
+            # reference is the calibration's method.
+            cv = cleaned_cv if tester == params else _cross_validate(data, params)
+    if cv is None:
+        cv = _cross_validate(data, params)
+    # Fitted once the nodes are known: a calibration whose crosses are rejected is not
+    # first fitted with them.
+    t0 = time.perf_counter()
+    model = fit_model(data, params)
+    fit_time = time.perf_counter() - t0
     if isinstance(cv, CrossValidation):
         noise, source = reading_noise(measurement, data, _own_residuals(model, data))
         model = model.with_uncertainty(uncertainty_of(model, data, params, cv, noise, source))
@@ -198,7 +199,9 @@ def _fit(
         "or radial model, else the highest polynomial ≤ 5 the plate supports), less their "
         "smooth trend, times √(1 − leverage), standardised per coordinate by the larger of "
         "1.4826·MAD and the RMS without the largest 2 %; a node is misplaced when "
-        "P(χ²(2) > t) < false_alarm_rate / nodes, worst first, retested without it",
+        "P(χ²(2) > t) < false_alarm_rate / nodes; retested without the nodes found, in "
+        "rounds (those more than 2 steps from a worse one leave together and are then "
+        "judged again, one by one, by the fit without all of them), worst first",
     }
     report["nodes"]["outlier"] = _outlier_mask(report, outliers)
     if model.uncertainty is not None:
@@ -217,6 +220,13 @@ def _fit(
             "the plate or its measurement is damaged"
         )
     return FitResult(model, params, report, summary, not reasons, reasons)
+
+
+def _cross_validate(data: NodeData, params: FitParams) -> CrossValidation | CalibrationError:
+    try:
+        return cross_validate(data, params)
+    except CalibrationError as exc:  # a fold without enough nodes for the method
+        return exc
 
 
 def _own_residuals(model: CalibrationModel, data: NodeData) -> Any:

@@ -38,24 +38,34 @@ plate steps, a flexible smoother's extrapolate wildly at the corners. Each node'
 residual, less the smooth trend of all of them (what a model that does not fit leaves
 everywhere), times √(1 − h) (its leverage: a held-out residual's variance is σ²/(1 − h)),
 is standardised per coordinate by the larger of 1.4826 · MAD and the RMS without the
-largest 2 %; t = Σ_c (d_c / s_c)² ≈ χ²(2) on a clean plate. The worst node is declared
-misplaced when its tail probability exp(−t/2) is below α/n (Bonferroni over the n nodes,
-α = :data:`ALPHA`: on a clean plate the chance that any node is listed is at most α),
-then the test is repeated without it, so one bad node cannot hide another.
+largest 2 %; t = Σ_c (d_c / s_c)² ≈ χ²(2) on a clean plate. A node is misplaced when
+its tail probability exp(−t/2) is below α/n (Bonferroni over the n nodes, α =
+:data:`ALPHA`: on a clean plate the chance that any node is listed is at most α), and the
+test is repeated without the nodes found, so one bad node cannot hide another. A round
+takes the worst node and every other one above the threshold that is not next to a worse
+one (a spike spreads over its neighbours), and the nodes taken together are judged again
+by the fit without all of them — from its hat matrix, with no refit — once no node is
+left above the threshold (:func:`find_outliers`): a round per cross found costs a
+cross-validation each.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import NDArray
 
 from . import kernel_calls
 from .bases import vander2d
-from .crossval import CrossValidation, cross_validate
+from .crossval import CrossValidation, _held_out, cross_validate, fold_ids
 from .errors import CalibrationError
 from .lattice import Lattice, NodeData
 from .models import CalibrationModel
@@ -68,6 +78,7 @@ from .report import UM_PER_MM
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
 #: Plate-level false-alarm rate of the misplaced-cross test on a clean plate.
 ALPHA = 0.01
 #: Consistency factor of the median absolute deviation for a normal distribution.
@@ -337,20 +348,63 @@ def _systematic(
     smooths down to the bilinear part, whose square is the few-parts-in-n variance that
     the estimate's own noise leaves — an honest allowance for it).
     """
-    valid = np.zeros(data.shape, dtype=bool)
-    valid[rows, cols] = True
-    out = np.zeros((rows.size, 2))
     ok = np.isfinite(cv_res).all(axis=1)
-    valid[rows[~ok], cols[~ok]] = False
-    if valid.sum() < 4:
-        return out
-    smoother = grid_smoother(*data.shape)
+    if ok.sum() < 4:
+        return np.zeros((rows.size, 2))
+    z, _ = _smoothed(data.shape, rows[ok], cols[ok], cv_res[ok])
+    return np.asarray(z[rows, cols] ** 2)
+
+
+#: The fields smoothed in the current :func:`smoothing_scope` (None: none open).
+_smoothed_in_scope: ContextVar[dict[bytes, tuple[FloatArray, tuple[float, float]]] | None] = (
+    ContextVar("smoothed_in_scope", default=None)
+)
+
+
+@contextmanager
+def smoothing_scope() -> Iterator[None]:
+    """Within it (one fit), each field is smoothed once: the misplaced-cross test's last
+    round and the model-error estimate smooth the same held-out residuals when the
+    test's reference is the calibration's own method. Scoped, not a global memo, so
+    that a fit repeated on the same data costs what it costs."""
+    token = _smoothed_in_scope.set({})
+    try:
+        yield
+    finally:
+        _smoothed_in_scope.reset(token)
+
+
+def _smoothed(
+    shape: tuple[int, int], rows: IntArray, cols: IntArray, values: FloatArray
+) -> tuple[FloatArray, tuple[float, float]]:
+    """(rows, cols, 2) node values (k, 2) at (rows, cols) smoothed over the lattice, at
+    every node (measured or not), and the smoothing λ per coordinate (GCV); read-only,
+    shared within a :func:`smoothing_scope`."""
+    scope = _smoothed_in_scope.get()
+    key = b""
+    if scope is not None:
+        h = hashlib.blake2b(digest_size=16)
+        for arr in (np.asarray(shape), rows, cols, values):
+            h.update(np.ascontiguousarray(arr).tobytes())
+        key = h.digest()
+        hit = scope.get(key)
+        if hit is not None:
+            return hit
+    valid = np.zeros(shape, dtype=bool)
+    valid[rows, cols] = True
+    smoother = grid_smoother(*shape)
+    z = np.zeros((*shape, 2))
+    lambdas = []
     for c in range(2):
-        grid = np.full(data.shape, np.nan)
-        grid[rows[ok], cols[ok]] = cv_res[ok, c]
-        z, _ = smoother.smooth(grid, valid)
-        out[:, c] = z[rows, cols] ** 2
-    return out
+        grid = np.zeros(shape)
+        grid[rows, cols] = values[:, c]
+        z[..., c], info = smoother.smooth(grid, valid)
+        lambdas.append(float(info["lambda"]))
+    z.setflags(write=False)
+    result = (z, (lambdas[0], lambdas[1]))
+    if scope is not None:
+        scope[key] = result
+    return result
 
 
 # --------------------------------------------------------------------------- outliers
@@ -372,9 +426,62 @@ class Outlier:
         }
 
 
-def _scores(cv: CrossValidation, leverage: FloatArray) -> FloatArray:
-    """(n,) t = Σ_c (d_c / s_c)², d the held-out residual less its smooth trend over the
-    plate, times √(1 − h), s_c the robust scale of d.
+@dataclass(frozen=True)
+class _Round:
+    """One round of the test: each tested node's t, and what standardised it — the trend
+    of the held-out residuals over the plate (µm, at every node, measured or not, and
+    the smoothing λ per coordinate; None: too few nodes for a trend), and the centre
+    and scale per coordinate."""
+
+    t: FloatArray  # (n,), 0 where a node could not be predicted
+    trend: FloatArray  # (rows, cols, 2)
+    lambdas: tuple[float, float] | None
+    centre: FloatArray  # (2,)
+    scale: FloatArray  # (2,)
+
+    def put_back(
+        self, residual: FloatArray, leverage: FloatArray, rows: IntArray, cols: IntArray
+    ) -> FloatArray:
+        """(k,) t that nodes left out of this round would have had in it, from their
+        held-out residuals (k, 2) µm and leverages (k, 2) put back alone.
+
+        In the round the node's own value would have pulled the trend towards it: for
+        the smoother, which is penalised least squares, y − z = (1 − A_ss)(y − z₋ₛ)
+        exactly, z₋ₛ the trend without the node (this round's) and A_ss the smoother's
+        weight on the node's own value. A_ss is the complete lattice's (exact away from
+        holes; near them the true weight is larger, so this errs towards confirming).
+        """
+        d = residual - self.trend[rows, cols]
+        if self.lambdas is not None:
+            d = d * (1.0 - _own_weight(self.trend.shape[:2], self.lambdas, rows, cols))
+        d = _shrink(d, leverage)
+        return np.sum(((d - self.centre) / self.scale) ** 2, axis=1)
+
+
+def _own_weight(
+    shape: tuple[int, int], lambdas: tuple[float, float], rows: IntArray, cols: IntArray
+) -> FloatArray:
+    """(k, 2) weight of each node's own value in its smoothed value, per coordinate, on
+    the complete lattice: Σ_ab V_ia² V_jb² / (1 + λ (w_a + w_b)) in the tensor eigenbasis
+    of the second-difference penalty."""
+    sm = grid_smoother(*shape)
+    vy, vx = sm.Vy[rows] ** 2, sm.Vx[cols] ** 2
+    return np.stack(
+        [np.einsum("ka,ab,kb->k", vy, 1.0 / (1.0 + lam * sm.penalty), vx) for lam in lambdas],
+        axis=1,
+    )
+
+
+def _shrink(d: FloatArray, leverage: FloatArray) -> FloatArray:
+    return d * np.sqrt(np.clip(1.0 - leverage, 0.05, 1.0))
+
+
+def _scores(
+    e: FloatArray, rows: IntArray, cols: IntArray, shape: tuple[int, int], leverage: FloatArray
+) -> _Round:
+    """t = Σ_c (d_c / s_c)² per node, d the held-out residual (``e``, (n, 2) µm at the
+    nodes (rows, cols) of a plate of ``shape``) less its smooth trend over the plate,
+    times √(1 − h), s_c the robust scale of d.
 
     A held-out residual's variance grows with the node's leverage h, σ²/(1 − h) for
     least squares: a corner predicted from one side only is not misplaced for missing
@@ -385,19 +492,15 @@ def _scores(cv: CrossValidation, leverage: FloatArray) -> FloatArray:
     barrel — and must not make the corners look misplaced; a misplaced cross is a spike
     the smoothing does not follow.
     """
-    e = cv.forward
     ok = np.isfinite(e).all(axis=1)
-    d = np.array(e)
+    trend: FloatArray = np.zeros((*shape, 2))
+    lambdas = None
     if ok.sum() >= 4:
-        valid = np.zeros(cv.shape, dtype=bool)
-        valid[cv.rows[ok], cv.cols[ok]] = True
-        smoother = grid_smoother(*cv.shape)
-        for c in range(2):
-            grid = np.zeros(cv.shape)
-            grid[cv.rows[ok], cv.cols[ok]] = e[ok, c]
-            z, _ = smoother.smooth(grid, valid)
-            d[:, c] = e[:, c] - z[cv.rows, cv.cols]
-    d *= np.sqrt(np.clip(1.0 - leverage, 0.05, 1.0))
+        # Smoothed in mm, as the model-error estimate smooths the same residuals
+        # (:func:`_systematic`; one smoothing for both within a fit).
+        mm, lambdas = _smoothed(shape, rows[ok], cols[ok], (e / UM_PER_MM)[ok])
+        trend = mm * UM_PER_MM
+    d = _shrink(e - trend[rows, cols], leverage)
     med = np.median(d[ok], axis=0)
     dev = np.abs(d[ok] - med)
     # The scale: the larger of the MAD's (robust to the misplaced crosses themselves)
@@ -408,7 +511,122 @@ def _scores(cv: CrossValidation, leverage: FloatArray) -> FloatArray:
     trimmed = np.sqrt(np.mean(np.sort(dev, axis=0)[:keep] ** 2, axis=0))
     s = np.maximum(np.maximum(MAD_SCALE * np.median(dev, axis=0), trimmed), SCALE_FLOOR_UM)
     t = np.sum(((d - med) / s) ** 2, axis=1)
-    return np.where(ok, t, 0.0)
+    return _Round(np.where(ok, t, 0.0), trend, lambdas, med, s)
+
+
+@dataclass(frozen=True)
+class _LeaveOut:
+    """The reference fitted on every node, as a linear smoother (the lens model
+    linearised at its solution, as its cross-validation is).
+
+    Its held-out residuals (:meth:`held_out`) are the forward half of its
+    cross-validation, the same computation on the same fit (bit for bit), so the first
+    round of the test needs no cross-validation of its own; and the residual that a fit
+    without a set S of nodes leaves at S is (I − H_SS)⁻¹ e_S, with H the hat matrix and
+    e the residuals of the fit on every node — no refit (:meth:`left_out`).
+
+    Rows of the weighted problem: one per node with both coordinates as columns (the
+    polynomial, one design for both), or the x rows of every node, then the y rows
+    (the lens model, whose coordinates share parameters).
+    """
+
+    q: FloatArray  # (m, p) orthonormal basis of the weighted design (Jacobian)
+    e: FloatArray  # (m, 2) or (m, 1) weighted residuals, ideal − fitted
+    sw: FloatArray  # (m,) square roots of the weights
+    output_scale: float  # mm per solver unit (1: the polynomial solves in mm)
+    n: int  # nodes
+
+    @property
+    def linear(self) -> bool:
+        """True for the polynomial: its hat matrix does not change with the data."""
+        return self.e.shape[1] == 2
+
+    def _rows(self, nodes: IntArray) -> IntArray:
+        return nodes if self.linear else np.concatenate([nodes, nodes + self.n])
+
+    def _per_node(self, h: FloatArray) -> FloatArray:
+        k = h.size if self.linear else h.size // 2
+        return np.stack([h, h] if self.linear else [h[:k], h[k:]], axis=1)
+
+    def _to_um(self, weighted: FloatArray, rows: IntArray) -> FloatArray:
+        """(k, 2) µm of weighted residuals at ``rows``, in the cross-validation's order
+        of operations."""
+        if self.linear:
+            return weighted / self.sw[rows, None] * UM_PER_MM
+        r = weighted[:, 0] / self.sw[rows]
+        k = r.size // 2
+        return np.stack([r[:k], r[k:]], axis=1) * self.output_scale * UM_PER_MM
+
+    @property
+    def leverage(self) -> FloatArray:
+        """(n, 2) leverage of each node per coordinate."""
+        return self._per_node(np.sum(self.q**2, axis=1))
+
+    def held_out(self) -> FloatArray:
+        """(n, 2) forward held-out residuals, µm: the cross-validation's own folds and
+        closed form (``crossval``), on this fit."""
+        folds = fold_ids(self.n)
+        ew = _held_out(self.q, self.e, folds if self.linear else np.tile(folds, 2))
+        return self._to_um(ew, np.arange(self.q.shape[0]))
+
+    def leverage_without(self, nodes: IntArray) -> FloatArray:
+        """(n − k, 2) leverage of the other nodes in the fit without ``nodes``, in their
+        order: h_i = q_iᵀ (I − Q_Sᵀ Q_S)⁻¹ q_i, the same as the reduced design's own
+        (:attr:`linear` models only)."""
+        keep = np.ones(self.n, dtype=bool)
+        keep[nodes] = False
+        qs = self.q[self._rows(nodes)]
+        chol = scipy.linalg.cholesky(np.eye(self.q.shape[1]) - qs.T @ qs, lower=True)
+        z = scipy.linalg.solve_triangular(
+            chol, self.q[self._rows(np.flatnonzero(keep))].T, lower=True
+        )
+        return self._per_node(np.sum(z**2, axis=0))
+
+    def left_out(self, nodes: IntArray) -> tuple[FloatArray, FloatArray]:
+        """(k, 2) residuals, µm, at ``nodes`` (indices of the valid nodes) of the fit
+        without all of them, and (k, 2) the leverage each would have put back alone,
+        h*/(1 + h*) with h* = q_sᵀ (I − Q_Sᵀ Q_S)⁻¹ q_s; NaN if the rest cannot
+        predict them."""
+        k = nodes.size
+        b = self._rows(nodes)
+        qb = self.q[b]
+        inner = np.eye(self.q.shape[1]) - qb.T @ qb
+        try:
+            factor = scipy.linalg.cho_factor(inner)
+        except np.linalg.LinAlgError:
+            return np.full((k, 2), np.nan), np.full((k, 2), np.nan)
+        if np.min(np.abs(np.diag(factor[0]))) ** 2 <= 1e-12:  # as the cross-validation
+            return np.full((k, 2), np.nan), np.full((k, 2), np.nan)
+        x = scipy.linalg.cho_solve(factor, qb.T)  # (I − Q_Sᵀ Q_S)⁻¹ Q_Sᵀ
+        r = self._to_um(self.e[b] + qb @ (x @ self.e[b]), b)
+        h_star = np.sum(qb * x.T, axis=1)
+        return r, self._per_node(h_star / (1.0 + h_star))
+
+
+def _leave_out(data: NodeData, params: FitParams) -> _LeaveOut:
+    """The reference's forward fit on ``data`` as a :class:`_LeaveOut`: the fit its
+    cross-validation makes (``fit_model``'s forward polynomial, or the memoised lens
+    fit), with the cross-validation's basis."""
+    U, X, w, rows, cols = data.flat()
+    if params.method == "radial":
+        fit = fit_radial_map(U, X, w, params.radial_terms, params.tangential, what="radial forward")
+        q, _ = np.linalg.qr(fit.jacobian)
+        e = fit.weighted_residuals[:, None]
+        return _LeaveOut(q, e, fit.sqrt_weights, fit.output_scale, U.shape[0])
+    fwd = fit_poly(
+        U,
+        X,
+        w,
+        params.degree,
+        params.basis,
+        index_rows=rows,
+        index_cols=cols,
+        what="polynomial forward",
+    )
+    sw = np.sqrt(w)
+    s, t = Window.of(U).normalise(U)
+    q, _ = np.linalg.qr(vander2d(s, t, params.degree, "legendre") * sw[:, None])
+    return _LeaveOut(q, (X - fwd.poly(U)) * sw[:, None], sw, 1.0, U.shape[0])
 
 
 def threshold(n: int) -> float:
@@ -445,29 +663,106 @@ def _leverage(data: NodeData, params: FitParams) -> FloatArray:
     return _poly_leverage(U, w, params.degree)
 
 
-def find_outliers(
-    data: NodeData, params: FitParams, cv: CrossValidation, max_count: int
-) -> tuple[list[Outlier], NodeData, CrossValidation]:
-    """Misplaced crosses, worst first, with the data and cross-validation without them.
+#: A node this many plate steps or fewer (along rows and columns) from a worse one is
+#: left to the next round: the trend's smoothing spreads a misplaced cross's spike over
+#: its neighbours, which then look misplaced too.
+SEPARATION = 2
 
-    Stops at ``max_count`` (one more than the profile allows, so that the caller can
-    reject) or when no node exceeds the threshold.
+
+def _separated(nodes: IntArray, rows: IntArray, cols: IntArray) -> IntArray:
+    """Of ``nodes`` (worst first), those more than :data:`SEPARATION` steps from every
+    worse one."""
+    r, c = rows[nodes], cols[nodes]
+    near = np.maximum(np.abs(r[:, None] - r[None, :]), np.abs(c[:, None] - c[None, :]))
+    near = np.tril(near <= SEPARATION, k=-1)
+    return nodes[~near.any(axis=1)]
+
+
+def _round_leverage(
+    full: _LeaveOut, out: IntArray, data: NodeData, params: FitParams
+) -> FloatArray:
+    """(n, 2) leverages of ``data``, the full data without the nodes ``out``: for the
+    polynomial downdated from the full design's (no new factorisation)."""
+    if full.linear:
+        try:
+            return full.leverage_without(out)
+        except np.linalg.LinAlgError:  # the rest is (nearly) rank-deficient
+            pass
+    return _leverage(data, params)
+
+
+def find_outliers(
+    data: NodeData, params: FitParams, max_count: int
+) -> tuple[list[Outlier], NodeData, CrossValidation | None]:
+    """Misplaced crosses, worst first, with the data without them and the reference's
+    cross-validation (``params``) there (None when no node was left out).
+
+    The first round takes its held-out residuals from the reference's fit itself
+    (:meth:`_LeaveOut.held_out`, the same as its cross-validation's). The test is
+    iterated so that one bad node cannot hide another: each further round tests the
+    nodes left with a new cross-validation. Strictly, the worst node alone would leave
+    each round, one cross-validation per cross found; here every node above the
+    threshold and more than :data:`SEPARATION` steps from a worse one leaves at once
+    (misplaced crosses that far apart barely touch each other's test). Then, once no
+    node is left above the threshold, the nodes that left together are judged again as
+    if each were put back alone into the last round (:meth:`_Round.put_back`, with
+    their residuals from the fit without all of them, :meth:`_LeaveOut.left_out`: no
+    refit), against the threshold of one node more. If one of them fails, those that
+    fail are put back and the test goes on one node a round, as strictly.
+
+    The residual and score listed are those of the node's last judgement. Stops at
+    ``max_count`` (one more than the profile allows, so that the caller can reject) or
+    when no node exceeds the threshold.
     """
-    found: list[Outlier] = []
-    while len(found) < max_count:
-        t = _scores(cv, _leverage(data, params))
-        n = int(t.size)
-        k = int(np.argmax(t))
-        if n < 4 or t[k] <= threshold(n):
+    full = _leave_out(data, params)
+    _, _, _, rows0, cols0 = data.flat()
+    index = np.full(data.shape, -1, dtype=np.int64)
+    index[rows0, cols0] = np.arange(rows0.size)
+    original = data
+    out = np.zeros(0, dtype=np.int64)  # indices of the valid nodes of ``original``
+    found: dict[int, tuple[FloatArray, float]] = {}  # index → (residual µm, t)
+    batch, batched = True, False
+    e, rows, cols, leverage = full.held_out(), rows0, cols0, full.leverage
+    cv: CrossValidation | None = None
+    while True:
+        rnd = _scores(e, rows, cols, data.shape, leverage)
+        n = int(rnd.t.size)
+        if n < 4:
             break
-        i, j = int(cv.rows[k]), int(cv.cols[k])
-        found.append(
-            Outlier(i, j, (float(cv.forward[k, 0]), float(cv.forward[k, 1])), math.sqrt(t[k]))
-        )
-        measured = np.array(data.measured)
-        weights = np.array(data.weights)
-        measured[i, j] = np.nan
-        weights[i, j] = 0.0
-        data = NodeData(data.lattice, measured, weights)
+        hits = np.flatnonzero(rnd.t > threshold(n))
+        hits = hits[np.argsort(-rnd.t[hits], kind="stable")]
+        if hits.size == 0:
+            if not batched:
+                break
+            residual, h = full.left_out(out)
+            t = rnd.put_back(residual, h, rows0[out], cols0[out])
+            found = {int(k): (residual[j], float(t[j])) for j, k in enumerate(out)}
+            confirmed = t > threshold(n + 1)  # NaN (cannot be predicted): not confirmed
+            if confirmed.all():
+                break
+            out = out[confirmed]
+            batch = batched = False
+        else:
+            picks = (_separated(hits, rows, cols) if batch else hits[:1])[: max_count - out.size]
+            batched |= picks.size > 1
+            at = index[rows[picks], cols[picks]]
+            for k, a in zip(picks, at, strict=True):
+                found[int(a)] = (e[k], float(rnd.t[k]))
+            out = np.concatenate([out, at])
+        data = original.without(rows0[out], cols0[out])
         cv = cross_validate(data, params)
-    return found, data, cv
+        if out.size >= max_count:
+            break
+        e, rows, cols = cv.forward, cv.rows, cv.cols
+        leverage = _round_leverage(full, out, data, params)
+    listed = sorted((int(k) for k in out), key=lambda k: -found[k][1])
+    outliers = [
+        Outlier(
+            int(rows0[k]),
+            int(cols0[k]),
+            (float(found[k][0][0]), float(found[k][0][1])),
+            math.sqrt(found[k][1]),
+        )
+        for k in listed
+    ]
+    return outliers, data, cv

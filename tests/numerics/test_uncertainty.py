@@ -5,14 +5,18 @@ import math
 import numpy as np
 import pytest
 
+from app.numerics import uncertainty as unc
+from app.numerics.bases import vander2d
+from app.numerics.crossval import cross_validate
 from app.numerics.errors import ParameterError
 from app.numerics.fit import fit
 from app.numerics.lattice import NodeData
 from app.numerics.methods import fit_model
 from app.numerics.params import FitParams
-from app.numerics.plate import Plate
+from app.numerics.plate import Measurement, Plate
+from app.numerics.poly import Window, fit_poly
 from app.numerics.serialize import dump_model, load_model
-from app.numerics.simulate import SimulatedDevice, camera_plate, simulate_plate
+from app.numerics.simulate import SimulatedDevice, SimulatedPlate, camera_plate, simulate_plate
 from app.numerics.uncertainty import ALPHA, difference_noise, threshold
 
 from .conftest import points_on_plate
@@ -174,3 +178,119 @@ def test_false_alarm_rate_on_clean_plates_is_below_alpha_in_a_sample() -> None:
         m = simulate_plate(plate, device, repetitions=3, seed=100 + seed).measurement
         alarms += bool(fit(m, FitParams(method="poly", degree=3)).report["outliers"])
     assert alarms <= 2
+
+
+# ------------------------------------------------- the test's shortcuts against references
+
+SCANNER = Plate(13, 20, 10.0, 10.0)
+POLY5 = FitParams(method="poly", degree=5)
+
+
+def _misplaced(seed: int, count: int = 3, um: float = 40.0) -> SimulatedPlate:
+    device = SimulatedDevice.film_scanner(SCANNER)
+    return simulate_plate(SCANNER, device, repetitions=5, seed=seed, outliers=count, outlier_um=um)
+
+
+def _one_a_round(data: NodeData, params: FitParams, max_count: int) -> list[tuple[int, int]]:
+    """The test strictly one node a round, each round a new cross-validation."""
+    found: list[tuple[int, int]] = []
+    cv = cross_validate(data, params)
+    while len(found) < max_count:
+        t = unc._scores(cv.forward, cv.rows, cv.cols, cv.shape, unc._leverage(data, params)).t
+        k = int(np.argmax(t))
+        if t.size < 4 or t[k] <= threshold(t.size):
+            break
+        found.append((int(cv.rows[k]), int(cv.cols[k])))
+        data = data.without(cv.rows[k : k + 1], cv.cols[k : k + 1])
+        cv = cross_validate(data, params)
+    return found
+
+
+@pytest.mark.parametrize(
+    ("sim", "params"),
+    [
+        (_misplaced(11), POLY5),
+        (simulate_plate(Plate(9, 13, 10.0, 10.0), repetitions=3, seed=1), FitParams()),
+        (
+            simulate_plate(
+                camera_plate(9, 13),
+                SimulatedDevice.camera_lens("brown-barrel", camera_plate(9, 13)),
+                repetitions=3,
+                seed=2,
+                outliers=2,
+            ),
+            FitParams(method="radial"),
+        ),
+    ],
+)
+def test_the_first_round_is_the_cross_validation_bit_for_bit(sim, params) -> None:
+    data = NodeData.of_measurement(sim.measurement)
+    first = unc._leave_out(data, params)
+    np.testing.assert_array_equal(first.held_out(), cross_validate(data, params).forward)
+    np.testing.assert_array_equal(first.leverage, unc._leverage(data, params))
+
+
+def test_nodes_left_out_are_predicted_as_by_a_refit_without_them() -> None:
+    data = NodeData.of_measurement(_misplaced(11).measurement)
+    U_, X, w, rows, cols = data.flat()
+    left = np.array([5, 77, 201, 202])  # two of them neighbours
+    residual, put_back = unc._leave_out(data, POLY5).left_out(left)
+    rest = np.setdiff1d(np.arange(rows.size), left)
+    refit = fit_poly(U_[rest], X[rest], w[rest], 5, POLY5.basis).poly
+    np.testing.assert_allclose(residual, (X[left] - refit(U_[left])) * 1e3, rtol=1e-9)
+    # The leverage each would have put back alone, from the normal equations.
+    s, t = Window.of(U_).normalise(U_)
+    A = vander2d(s, t, 5, "legendre")
+    for j, k in enumerate(left):
+        design = A[np.append(rest, k)]
+        h = A[k] @ np.linalg.solve(design.T @ design, A[k])
+        np.testing.assert_allclose(put_back[j], [h, h], rtol=1e-10)
+    reduced = data.without(rows[left], cols[left])
+    np.testing.assert_allclose(
+        unc._leave_out(data, POLY5).leverage_without(left),
+        unc._leverage(reduced, POLY5),
+        rtol=1e-12,
+    )
+
+
+@pytest.mark.parametrize(
+    ("sim", "batched", "confirmed"),
+    [
+        (_misplaced(11), True, True),  # three crosses at once, confirmed
+        (_misplaced(30_009, 4, 15.0), True, False),  # a confirmation fails: one a round
+        (_misplaced(20_026), True, True),  # a corner cross missed as strictly (see README)
+        (_misplaced(300, 1, 30.0), False, None),  # one cross: strictly the same rounds
+    ],
+)
+def test_rounds_find_what_one_node_a_round_finds(sim, batched, confirmed, monkeypatch) -> None:
+    """The same nodes as the straightforward test, over each path of the rounds."""
+    judged: list[bool] = []
+    put_back = unc._Round.put_back
+
+    def spy(self, *args):  # type: ignore[no-untyped-def]
+        t = put_back(self, *args)
+        judged.append(bool(np.all(t > threshold(self.t.size + 1))))
+        return t
+
+    monkeypatch.setattr(unc._Round, "put_back", spy)
+    data = NodeData.of_measurement(sim.measurement)
+    found, cleaned, cv = unc.find_outliers(data, POLY5, 27)
+    listed = sorted((o.row, o.col) for o in found)
+    assert listed == sorted(_one_a_round(data, POLY5, 27))
+    assert bool(judged) == batched and (not judged or judged[0] == confirmed)
+    assert cv is not None and cleaned.valid.sum() == data.valid.sum() - len(found)
+    np.testing.assert_array_equal(cv.forward, cross_validate(cleaned, POLY5).forward)
+
+
+def test_a_rejected_cross_leaves_the_fit_of_the_plate_without_it() -> None:
+    """reject: the report (held-out figures, residuals, uncertainty) is that of the same
+    plate with the crosses found unread, fitted with outliers kept."""
+    sim = _misplaced(11)
+    result = fit(sim.measurement, POLY5)
+    samples = np.array(sim.measurement.samples)
+    for o in result.report["outliers"]:
+        samples[:, o["row"], o["col"]] = np.nan
+    holes = fit(Measurement(SCANNER, samples), POLY5.replace(outliers="keep"))
+    assert len(result.report["outliers"]) == 3
+    for key in ("heldout", "forward", "inverse", "uncertainty"):
+        assert result.report[key] == holes.report[key], key
