@@ -65,6 +65,8 @@ def test_session_cookie_is_httponly_samesite_and_signed(client: TestClient, keys
     assert secret_of(keys.reader) not in cookie
     assert web.get("/ui").status_code == 200
     body, _, mac = value.partition(".")
+    # Replaced, not added beside: of two cookies of one name the server reads the last sent.
+    web.cookies.delete("calib_session")
     web.cookies.set("calib_session", f"{body}.{mac[:-2]}AA")
     assert web.get("/ui").status_code == 303, "a forged signature must not sign anyone in"
 
