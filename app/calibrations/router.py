@@ -21,7 +21,7 @@ from app.calibrations.schemas import (
 from app.core.db import ReadSession, WriteSession
 from app.core.errors import AppError
 from app.core.idempotency import Idempotency, answer_response
-from app.core.inputs import MAX_DB_INT, parse_query_time, to_utc
+from app.core.inputs import parse_query_time, to_utc
 from app.core.openapi import problems
 from app.core.pagination import decode_int_cursor, encode_cursor
 from app.core.responses import cached_response, json_response
@@ -47,9 +47,9 @@ TIME_QUERY = "RFC 3339 time with a zone, or a date (midnight UTC)"
 
 
 def existing_version(device_id: str, version: int) -> int:
-    """404 for a version beyond what a database column holds: no calibration has it."""
-    if version > MAX_DB_INT:
-        raise AppError(404, f"device {device_id!r} has no calibration version {version}")
+    """404 for a version no calibration can have (below 1, beyond a database integer)."""
+    if not service.is_version(version):
+        raise service.not_found(device_id, version)
     return version
 
 

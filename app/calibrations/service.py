@@ -130,7 +130,7 @@ def get_calibration(
     with_model: bool = False,
     for_update: bool = False,
 ) -> Calibration:
-    if version > MAX_DB_INT:  # beyond a database integer (PostgreSQL refuses the query)
+    if not is_version(version):  # PostgreSQL refuses to compare beyond its integer
         raise not_found(device_id, version)
     query = select(Calibration).where(
         Calibration.device_id == device_id, Calibration.version == version
@@ -145,6 +145,12 @@ def get_calibration(
     if calibration is None:
         raise not_found(device_id, version)
     return calibration
+
+
+def is_version(version: int) -> bool:
+    """Whether a calibration can have ``version``: versions count from 1, and one beyond a
+    database integer (PostgreSQL's ``integer``) names no row on either database."""
+    return 1 <= version <= MAX_DB_INT
 
 
 def not_found(device_id: str, version: int) -> AppError:

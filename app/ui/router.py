@@ -10,6 +10,7 @@ sign-in form and brought back afterwards.
 from __future__ import annotations
 
 import logging
+import re
 import threading
 from collections.abc import Awaitable, Callable, Coroutine, Mapping
 from dataclasses import dataclass
@@ -185,10 +186,45 @@ def signed_in(role: str) -> Callable[[Request], Awaitable[Visitor]]:
             target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
             raise SignInRequiredError(target)
         with_role(who.principal, role)
+        check_versions(request)
         return who
 
     dependency.__name__ = f"ui_{role}"
     return dependency
+
+
+#: The parameters (path or query) by which a page names a calibration version.
+VERSION_PARAMS = ("version", "a", "b")
+_INTEGER = re.compile(r"-?[0-9]+")
+
+
+def check_versions(request: Request) -> None:
+    """404 on every page naming a version no calibration can have (zero, negative, beyond a
+    database integer), checked once here for all of them: after sign-in and role, as the
+    API does, and before the page's own parameters are validated."""
+    route = request.scope.get("route")
+    device_id = request.path_params.get("device_id")
+    if not isinstance(route, APIRoute) or device_id is None:
+        return
+    declared = {p.name for p in (*route.dependant.path_params, *route.dependant.query_params)}
+    for name in declared.intersection(VERSION_PARAMS):
+        raw = request.path_params.get(name, request.query_params.get(name))
+        if raw is not None:
+            version_of(device_id, raw)
+
+
+def version_of(device_id: str, text: str) -> int | None:
+    """``text`` as a version if it is an integer in ASCII digits (others are left to the
+    page's validation); 404 if no calibration can have it."""
+    if not _INTEGER.fullmatch(text):
+        return None
+    if len(text) > 20:  # beyond any version, and int() refuses over 4,300 digits
+        shown = f"{text[:20]}… ({len(text)} characters)"
+        raise AppError(404, f"device {device_id!r} has no calibration version {shown}")
+    version = int(text)
+    if not calibrations.is_version(version):
+        raise calibrations.not_found(device_id, version)
+    return version
 
 
 Anyone = Annotated[Visitor, Depends(visitor)]
@@ -540,8 +576,8 @@ def compare_page(
     request: Request,
     session: ReadSession,
     who: Reader,
-    a: Annotated[int, Query(ge=1)],
-    b: Annotated[int, Query(ge=1)],
+    a: int,
+    b: int,
 ) -> Response:
     left = service.calibration_view(session, device_id, a)
     right = service.calibration_view(session, device_id, b)
@@ -628,10 +664,11 @@ def drift_image(
     device_id: str, a: int, filename: str, request: Request, session: ReadSession, _: Reader
 ) -> Response:
     b_text, _dot, fmt = filename.rpartition(".")
-    if not b_text.isdigit() or fmt not in ("svg", "png"):
+    b = version_of(device_id, b_text)
+    if b is None or fmt not in ("svg", "png"):
         raise AppError(404, f"no drift image {filename!r}; ask for <version>.svg or .png")
     left = calibrations.get_calibration(session, device_id, a)
-    right = calibrations.get_calibration(session, device_id, int(b_text))
+    right = calibrations.get_calibration(session, device_id, b)
     state = ui_state(request)
 
     def render_it() -> bytes:
