@@ -289,14 +289,16 @@ def patch_fixed_point(
     lattice: Lattice,
     *,
     contraction: float,
+    curvature: float,
     rect: FloatArray,
     domain_tol: float,
     tol: float,
     maxit: int,
 ) -> tuple[FloatArray, BoolArray, BoolArray]:
-    """x = base + T(x) from ``base`` (the base map's image): a Newton step, then
-    fixed-point steps until the error bound from ``contraction`` (an upper bound of
-    ‖T′‖, :func:`.models.residual.contraction_bound`) is within ``tol``.
+    """x = base + T(x) from ``base`` (the base map's image): a Newton step, accepted
+    when its a-priori error bound from ``curvature`` (an upper bound of ‖T″‖) is within
+    ``tol``, else fixed-point steps until the error bound from ``contraction`` (of ‖T′‖;
+    both in :mod:`.models.residual`) is.
 
     Returns x, the mask of solutions outside ``rect`` widened by ``domain_tol``, and
     the mask of points whose step is still above ``tol`` after ``maxit`` steps (those
@@ -315,6 +317,7 @@ def patch_fixed_point(
         float(patches.step),
         patches.coef,
         contraction,
+        curvature,
         rect,
         domain_tol,
         tol,

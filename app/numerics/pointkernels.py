@@ -380,15 +380,33 @@ def patch_add(counter, n_blk, pts, lat, idx_x, idx_y, k, coef, out):  # pragma: 
 
 
 def patch_fixed_point(
-    counter, n_blk, base, lat, idx_x, idx_y, k, coef, lip, rect, tol, ftol, maxit, out, ood, bad
+    counter,
+    n_blk,
+    base,
+    lat,
+    idx_x,
+    idx_y,
+    k,
+    coef,
+    lip,
+    curv,
+    rect,
+    tol,
+    ftol,
+    maxit,
+    out,
+    ood,
+    bad,
 ):  # pragma: no cover - compiled
     """Solve x = base + T(x): one Newton step from x = base, then fixed-point steps.
 
-    ``lip`` bounds ‖T′‖ inside the table (:func:`..models.residual.contraction_bound`),
-    so a fixed-point step s leaves an error of at most s·lip/(1 − lip) (Banach): a
-    solution is accepted when that bound is within ``ftol`` (mm) — usually after the
-    first fixed-point step, which checks the Newton step — and, outside the table or
-    for lip ≥ 1/2, when the step itself is. ``bad`` where no step met it within
+    ``lip`` bounds ‖T′‖ and ``curv`` ‖T″‖ inside the table (``contraction_bound``,
+    ``curvature_bound`` in :mod:`..models.residual`). The Newton step Δ from b is
+    accepted at once when its a-priori error bound (M/2)/(1 − L)·((1 + L)|Δ|/(1 − L))²
+    is within ``ftol`` (mm) — a calibration whose residual map is small, as on a lens
+    model — and otherwise checked by fixed-point steps: a step s leaves an error of at
+    most s·L/(1 − L) (Banach), usually within ``ftol`` after the first; outside the
+    table or for L ≥ 1/2 the step itself must be. ``bad`` where no step met it within
     ``maxit`` (those rows are NaN); ``ood`` where the solution leaves ``rect`` widened
     by ``tol``.
 
@@ -402,6 +420,10 @@ def patch_fixed_point(
     y0 = rect[2] - tol
     y1 = rect[3] + tol
     q = lip / (1.0 - lip) if lip < 0.5 else 1.0
+    # |x1 − x*| ≤ newton · |Δ|² (Kantorovich, with |x* − b| ≤ (1 + L)|Δ|/(1 − L))
+    newton = 0.5 * curv / (1.0 - lip) * ((1.0 + lip) / (1.0 - lip)) ** 2 if lip < 0.5 else np.inf
+    last_x = idx_x[idx_x.shape[0] - 1]
+    last_y = idx_y[idx_y.shape[0] - 1]
     bf = base.reshape(2 * base.shape[0])
     of = out.reshape(2 * base.shape[0])
     n_pts = base.shape[0]
@@ -431,10 +453,19 @@ def patch_fixed_point(
             det = ja * jd - jb * jc
             inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
             w = 1.0 / det if inside & (det > 0.25) else 0.0  # a select, not a branch
-            xs[i] = bx + (jd * vx - jb * vy) * w
-            ys[i] = by + (ja * vy - jc * vx) * w
+            x = bx + (jd * vx - jb * vy) * w
+            y = by + (ja * vy - jc * vx) * w
+            xs[i] = x
+            ys[i] = y
+            fx = (x - lat[0]) * lat[2]
+            fy = (y - lat[1]) * lat[3]
+            still = (fx >= 0.0) & (fx <= last_x) & (fy >= 0.0) & (fy <= last_y)
+            step2 = (x - bx) * (x - bx) + (y - by) * (y - by)
+            done[i] = (w != 0.0) & still & (newton * step2 <= ftol)
         # The first fixed-point step: it checks Newton's and usually finishes it.
         for i in range(m):
+            if done[i]:
+                continue
             bx = bf[2 * (lo + i)]
             by = bf[2 * (lo + i) + 1]
             x = xs[i]

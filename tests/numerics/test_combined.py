@@ -7,7 +7,7 @@ from numpy.testing import assert_allclose
 from app.numerics.lattice import NodeData
 from app.numerics.models import coarse_indices, fit_combined, lsq_bilinear_spline
 from app.numerics.plate import Measurement, Plate
-from app.numerics.simulate import SimulatedDevice, simulate_plate
+from app.numerics.simulate import SimulatedDevice, camera_plate, simulate_plate
 
 from .conftest import node_data, points_on_plate
 
@@ -67,6 +67,36 @@ def test_the_spline_forward_solves_its_equation_within_the_tolerance(base: str) 
         grad.append((hi - lo) / (2 * h))
     sampled = np.sqrt(sum(np.sum(g**2, axis=1) for g in grad)).max()
     assert sampled <= model._contraction < 50 * sampled
+
+
+def test_a_small_residual_map_is_solved_by_the_newton_step_alone() -> None:
+    """On a lens model with a spline residual (sub-micron residuals) the Newton step's
+    a-priori bound already meets the tolerance: the answer solves x = B(u) + T(x), and
+    the curvature bound is above ‖T″‖ sampled by second differences."""
+    plate = camera_plate(13, 19)
+    device = SimulatedDevice.camera_lens("brown-barrel", plate)
+    sim = simulate_plate(plate, device, noise_um=0.5, seed=3)
+    model = fit_combined(
+        node_data(sim), 3, "legendre", 1, "lsq", base="radial", interpolant="spline"
+    )
+    xy = points_on_plate(plate, 5000, seed=8)
+    uv = model.inverse(xy, exact=True).points
+    x = model.forward(uv).points
+    d = np.zeros_like(x)
+    model.forward_table.add_to(model.lattice, x, d)
+    assert np.abs(x - (model.forward_base(uv) + d)).max() <= model._fixed_point_tol
+    h = 1e-3
+    second = []
+    for e in (np.array([h, 0.0]), np.array([0.0, h])):
+        hi, mid, lo = (np.zeros_like(xy) for _ in range(3))
+        for pts, out in ((xy + e, hi), (xy, mid), (xy - e, lo)):
+            model.forward_table.add_to(model.lattice, pts, out)
+        second.append((hi - 2 * mid + lo) / h**2)
+    sampled = np.sqrt(sum(np.sum(g**2, axis=1) for g in second)).max()
+    assert sampled <= model._curvature
+    residual = np.abs(d).max()
+    newton_bound = 0.5 * model._curvature * (2 * residual) ** 2
+    assert newton_bound < model._fixed_point_tol  # so the step alone is accepted
 
 
 def test_inverse_is_polynomial_plus_table(scanner) -> None:

@@ -38,6 +38,7 @@ from .residual import (
     ResidualTable,
     build_residual_table,
     contraction_bound,
+    curvature_bound,
     spline_table,
 )
 
@@ -81,6 +82,7 @@ class CombinedModel(CalibrationModel):
     _orient: float = field(init=False, repr=False)
     _patches: PatchTable | None = field(init=False, repr=False)
     _contraction: float = field(init=False, repr=False)
+    _curvature: float = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         rect = self.lattice.rect
@@ -94,6 +96,8 @@ class CombinedModel(CalibrationModel):
         object.__setattr__(self, "_patches", patches)
         lip = 0.0 if patches is None else contraction_bound(patches, self.lattice)
         object.__setattr__(self, "_contraction", lip)
+        curv = 0.0 if patches is None else curvature_bound(patches, self.lattice)
+        object.__setattr__(self, "_curvature", curv)
 
     @property
     def is_1986(self) -> bool:
@@ -139,6 +143,7 @@ class CombinedModel(CalibrationModel):
                 self._patches,
                 self.lattice,
                 contraction=self._contraction,
+                curvature=self._curvature,
                 rect=self._rect,
                 domain_tol=self._dom_tol,
                 tol=self._fixed_point_tol,

@@ -268,6 +268,23 @@ def contraction_bound(patches: PatchTable, lattice: Lattice) -> float:
     return float(norm.max()) if norm.size else 0.0
 
 
+def curvature_bound(patches: PatchTable, lattice: Lattice) -> float:
+    """An upper bound of ‖T″‖ (the second derivatives' Frobenius norm, 1/mm) of a patch
+    table over its cells: |∂²/∂s²| ≤ Σ α(α−1)|c_αβ|, |∂²/∂s∂t| ≤ Σ αβ|c_αβ|,
+    |∂²/∂t²| ≤ Σ β(β−1)|c_αβ| on [0, 1]², scaled by the cell's widths. With it a Newton
+    step's error has an a-priori bound (see ``pointkernels.patch_fixed_point``)."""
+    c = patches.coef.reshape(*patches.coef.shape[:2], 2, 4, 4)  # (…, output, β, α)
+    p = np.arange(4.0)
+    a, b = p[None, None, None, None, :], p[None, None, None, :, None]
+    wx = np.diff(patches.idx_x)[None, :, None] * lattice.step_x
+    wy = np.diff(patches.idx_y)[:, None, None] * lattice.step_y
+    ss = np.abs(c * a * (a - 1)).sum(axis=(3, 4)) / wx**2
+    st = np.abs(c * a * b).sum(axis=(3, 4)) / (wx * wy)
+    tt = np.abs(c * b * (b - 1)).sum(axis=(3, 4)) / wy**2
+    norm = np.sqrt((ss**2 + 2 * st**2 + tt**2).sum(axis=2))
+    return float(norm.max()) if norm.size else 0.0
+
+
 #: Smoothing parameters tried by generalised cross-validation (log-spaced).
 GCV_LAMBDAS = np.logspace(-4.0, 8.0, 49)
 CG_TOL, CG_MAXIT = 1e-12, 200
