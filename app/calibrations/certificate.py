@@ -577,7 +577,7 @@ def _numerics(pages: Pages, cert: Certificate) -> None:
             worst, rms = number(trip.get("max"), None, u), number(trip.get("rms"), None, u)
             rows.append((label, f"round trip max {worst}, RMS {rms}"))
     for side, c in sorted((report.get("conditioning") or {}).items()):
-        rows.append((f"{side} conditioning", _conditioning(c)))
+        rows.append((f"{side} conditioning", conditioning(c)))
     if _finite(report.get("fit_time_ms")):
         rows.append(("fit time", f"{report['fit_time_ms']:.0f} ms"))
     if rows:
@@ -585,9 +585,10 @@ def _numerics(pages: Pages, cert: Certificate) -> None:
         pages.facts(rows)
 
 
-def _conditioning(c: Mapping[str, Any]) -> str:
-    """A least-squares fit reports its condition number and terms; the lens model's
-    nonlinear fit its equilibrated condition number and parameters."""
+def conditioning(c: Mapping[str, Any]) -> str:
+    """One side's conditioning, as the certificate and the history browser show it: a
+    least-squares fit reports its condition number and terms; the lens model's nonlinear
+    fit its equilibrated condition number and parameters."""
     if "condition" in c:
         what, value = "condition number", c["condition"]
     else:

@@ -8,6 +8,8 @@ from typing import Any
 
 from jinja2 import Environment
 
+from app.calibrations.certificate import conditioning
+
 VERDICTS = {
     "stable": "stable during measurement",
     "drifting": "drifting",
@@ -88,5 +90,13 @@ def param(value: Any) -> str:
 
 def install(env: Environment) -> None:
     env.filters.update(
-        num=num, sci=sci, when=when, iso=iso, age=age, verdict=verdict, node=node, param=param
+        num=num,
+        sci=sci,
+        when=when,
+        iso=iso,
+        age=age,
+        verdict=verdict,
+        node=node,
+        param=param,
+        conditioning=conditioning,
     )
