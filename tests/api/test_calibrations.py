@@ -89,7 +89,13 @@ def test_activation_and_rollback_are_atomic_and_audited(client: TestClient, keys
     assert client.get(f"/v1/devices/{device}", headers=keys.reader).json()["active_version"] == 1
     audit = client.get(f"/v1/devices/{device}/audit", headers=keys.reader).json()["items"]
     activations = [e["data"] for e in audit if e["action"] == "calibration.activate"]
-    assert activations[0] == {"from_version": 3, "to_version": 1, "rollback": True, "forced": False}
+    assert activations[0] == {
+        "from_version": 3,
+        "to_version": 1,
+        "rollback": True,
+        "forced": False,
+        "reason": None,  # none given (the browser asks for one; the API takes ?reason=)
+    }
     assert activations[-1]["from_version"] is None and activations[-1]["to_version"] == 1
 
 
