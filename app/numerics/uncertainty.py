@@ -453,9 +453,15 @@ class _Round:
         """
         d = residual - self.trend[rows, cols]
         if self.lambdas is not None:
-            d = d * (1.0 - _own_weight(self.trend.shape[:2], self.lambdas, rows, cols))
+            own = _own_weight(self.trend.shape[:2], self.lambdas, rows, cols)
+            # (1 − A) for its pull on the trend, 1/√(1 − A) as in the round
+            d = d * np.sqrt(np.maximum(1.0 - own, MIN_FREEDOM))
         d = _shrink(d, leverage)
         return np.sum(((d - self.centre) / self.scale) ** 2, axis=1)
+
+
+#: Floor of 1 − A (the smoother's weight on a node's own value) in the test's scores.
+MIN_FREEDOM = 1e-6
 
 
 def _own_weight(
@@ -481,7 +487,8 @@ def _scores(
 ) -> _Round:
     """t = Σ_c (d_c / s_c)² per node, d the held-out residual (``e``, (n, 2) µm at the
     nodes (rows, cols) of a plate of ``shape``) less its smooth trend over the plate,
-    times √(1 − h), s_c the robust scale of d.
+    over √(1 − A) (A the smoother's weight on the node's own value: the distance from the
+    trend of the others, standardised) and times √(1 − h), s_c the robust scale of d.
 
     A held-out residual's variance grows with the node's leverage h, σ²/(1 − h) for
     least squares: a corner predicted from one side only is not misplaced for missing
@@ -495,12 +502,20 @@ def _scores(
     ok = np.isfinite(e).all(axis=1)
     trend: FloatArray = np.zeros((*shape, 2))
     lambdas = None
+    d = e
     if ok.sum() >= 4:
         # Smoothed in mm, as the model-error estimate smooths the same residuals
         # (:func:`_systematic`; one smoothing for both within a fit).
         mm, lambdas = _smoothed(shape, rows[ok], cols[ok], (e / UM_PER_MM)[ok])
         trend = mm * UM_PER_MM
-    d = _shrink(e - trend[rows, cols], leverage)
+        # Judged against the trend of the others: y − z = (1 − A)(y − z₋ᵢ), A the
+        # smoother's weight on the node's own value, so (y − z)/√(1 − A) is the
+        # standardised distance from the trend without it. Where the smoothing nearly
+        # interpolates, a cross at a corner (few neighbours) would otherwise pull the
+        # trend onto itself and hide, while its neighbours are listed in its place.
+        own = _own_weight(shape, lambdas, rows, cols)
+        d = (e - trend[rows, cols]) / np.sqrt(np.maximum(1.0 - own, MIN_FREEDOM))
+    d = _shrink(d, leverage)
     med = np.median(d[ok], axis=0)
     dev = np.abs(d[ok] - med)
     # The scale: the larger of the MAD's (robust to the misplaced crosses themselves)

@@ -166,6 +166,21 @@ def test_three_misplaced_crosses_are_exactly_the_ones_listed() -> None:
     assert bad.summary["forward"]["s_R_cv"] <= 1.1 * clean_cv
 
 
+@pytest.mark.parametrize("seed", [20_026, 20_045])
+def test_a_cross_at_a_corner_is_listed_not_its_neighbours(seed: int) -> None:
+    """Crosses misplaced at a corner ((0, 19), (0, 0) with these seeds): where the trend
+    of the held-out residuals nearly interpolates, the corner used to pull it onto
+    itself and hide while its neighbours were listed; judged against the trend of the
+    others, exactly the three are."""
+    plate = Plate(13, 20, 10.0, 10.0)
+    device = SimulatedDevice.film_scanner(plate)
+    sim = simulate_plate(plate, device, repetitions=5, seed=seed, outliers=3, outlier_um=40.0)
+    truth = sorted(map(tuple, sim.outlier_nodes.tolist()))
+    assert any(r in (0, 12) and c in (0, 19) for r, c in truth)
+    result = fit(sim.measurement, FitParams(method="poly", degree=5))
+    assert sorted((o["row"], o["col"]) for o in result.report["outliers"]) == truth
+
+
 def test_false_alarm_rate_on_clean_plates_is_below_alpha_in_a_sample() -> None:
     """30 clean plates: no node listed (the plate-level false-alarm rate is ≤ ALPHA = 1 %,
     so 30 clean plates raise one or more alarms with probability ≤ 26 %; bench/ measures
@@ -257,8 +272,8 @@ def test_nodes_left_out_are_predicted_as_by_a_refit_without_them() -> None:
     ("sim", "batched", "confirmed"),
     [
         (_misplaced(11), True, True),  # three crosses at once, confirmed
-        (_misplaced(30_009, 4, 15.0), True, False),  # a confirmation fails: one a round
-        (_misplaced(20_026), True, True),  # a corner cross missed as strictly (see README)
+        (_misplaced(30_012, 4, 15.0), True, False),  # a confirmation fails: one a round
+        (_misplaced(20_026), True, True),  # a cross at a corner
         (_misplaced(300, 1, 30.0), False, None),  # one cross: strictly the same rounds
     ],
 )
