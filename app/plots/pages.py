@@ -116,9 +116,18 @@ class Pages:
         ha: Align = "left",
         fig: Figure | None = None,
     ) -> None:
-        """``text`` with its baseline at (x, y)."""
+        """``text`` with its baseline at (x, y), as written: never parsed as math text, for
+        user text (a device name, a note) may hold ``$`` signs, and the lines were measured
+        (:func:`text_width`) without math."""
         (fig or self.fig).text(
-            x / PAGE_W, y / PAGE_H, text, fontproperties=prop, color=color, ha=ha, va="baseline"
+            x / PAGE_W,
+            y / PAGE_H,
+            text,
+            fontproperties=prop,
+            color=color,
+            ha=ha,
+            va="baseline",
+            parse_math=False,
         )
 
     def rule(self, y: float, lw: float = 0.6, fig: Figure | None = None) -> None:

@@ -183,3 +183,36 @@ def test_certificate_errors_are_problem_details(
     r = get_certificate(client, device, 1, {})
     assert r.status_code == 401
     assert r.headers["content-type"] == "application/problem+json"
+
+
+def test_user_text_with_dollar_signs_is_printed_as_written(client: TestClient) -> None:
+    """Matplotlib reads ``$…$`` as math text: an unknown symbol was a 500, and a pair of
+    prices was typeset as a formula."""
+    made = client.post(
+        "/v1/keys", json={"role": "operator", "label": r"bench $\beta$ key"}, headers=ADMIN
+    )
+    assert made.status_code == 201, made.text
+    key = made.json()
+    device = make_device(
+        client,
+        {"preset": "scanner"},
+        name=r"Lab $\foo$ scanner",
+        unit="$u$",
+        description="Cost $5 and $6",
+    )
+    upload(
+        client,
+        device,
+        headers={"Authorization": f"Bearer {key['secret']}"},
+        operator=r"A. $\alpha$ Operator",
+        note="paid $5 and $6 per plate",
+    )
+    r = get_certificate(client, device, 1, ADMIN)
+    assert r.status_code == 200, r.text
+    text = text_of(r.content)
+    assert rf"Lab $\foo$ scanner ({device}) · calibration version 1" in text
+    assert "unit $u$ (measured coordinates; plate coordinates in mm)" in text
+    assert "description Cost $5 and $6" in text
+    assert r"by A. $\alpha$ Operator" in text
+    assert "note paid $5 and $6 per plate" in text
+    assert rf"by key {key['id']} (bench $\beta$ key)" in text

@@ -6,7 +6,8 @@ import re
 
 from fastapi.testclient import TestClient
 
-from tests.conftest import ADMIN
+from tests.api.test_certificate import text_of
+from tests.conftest import ADMIN, make_device, upload
 from tests.ui.conftest import Browsers, Seeded, browser
 
 
@@ -43,3 +44,15 @@ def test_the_certificate_needs_sign_in_and_a_version(
     r = browsers.reader.get(f"/ui/devices/{seeded.device}/calibrations/99/certificate.pdf")
     assert r.status_code == 404 and r.headers["content-type"].startswith("text/html")
     assert "has no calibration version 99" in r.text
+
+
+def test_the_download_prints_dollar_signs_as_written(
+    browsers: Browsers, client: TestClient
+) -> None:
+    """A ``$`` in a device's name is text, not matplotlib's math (``\\foo`` was a 500)."""
+    device = make_device(client, {"preset": "scanner"}, name=r"Lab $\foo$ scanner")
+    upload(client, device, note="Cost $5 and $6")
+    r = browsers.reader.get(f"/ui/devices/{device}/calibrations/1/certificate.pdf")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/pdf"
+    text = text_of(r.content)
+    assert rf"Lab $\foo$ scanner ({device})" in text and "note Cost $5 and $6" in text
