@@ -379,6 +379,16 @@ def patch_add(counter, n_blk, pts, lat, idx_x, idx_y, k, coef, out):  # pragma: 
         blk = fetch_add(counter, 0)
 
 
+@njit(inline="always", cache=True)
+def _settled(sx, sy, inside, q, ftol):  # pragma: no cover - compiled
+    """A fixed-point step (sx, sy) leaves an error within ``ftol``: by the Banach bound
+    |s|·L/(1 − L) (Euclidean, as L bounds the Jacobian's Frobenius norm; q = L/(1 − L))
+    inside the table, by the step itself (its larger coordinate) outside it."""
+    if inside:
+        return (sx * sx + sy * sy) * (q * q) <= ftol * ftol
+    return max(abs(sx), abs(sy)) <= ftol
+
+
 def patch_fixed_point(
     counter,
     n_blk,
@@ -472,11 +482,10 @@ def patch_fixed_point(
             y = ys[i]
             cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, x, y)
             dx, dy = _patch_eval(coef[cy, cx], s, t)
-            step = max(abs(bx + dx - x), abs(by + dy - y))
             xs[i] = bx + dx
             ys[i] = by + dy
             inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
-            done[i] = step * (q if inside else 1.0) <= ftol
+            done[i] = _settled(bx + dx - x, by + dy - y, inside, q, ftol)
         # The rest, point by point.
         for i in range(m):
             if done[i]:
@@ -488,11 +497,11 @@ def patch_fixed_point(
             for _ in range(maxit - 1):
                 cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, x, y)
                 dx, dy = _patch_eval(coef[cy, cx], s, t)
-                step = max(abs(bx + dx - x), abs(by + dy - y))
+                inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
+                settled = _settled(bx + dx - x, by + dy - y, inside, q, ftol)
                 x = bx + dx
                 y = by + dy
-                inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
-                if step * (q if inside else 1.0) <= ftol:
+                if settled:
                     done[i] = True
                     break
             xs[i] = x

@@ -99,6 +99,36 @@ def test_a_small_residual_map_is_solved_by_the_newton_step_alone() -> None:
     assert newton_bound < model._fixed_point_tol  # so the step alone is accepted
 
 
+@pytest.mark.parametrize("step", [1, 2])
+def test_bilinear_patches_are_solved_within_the_tolerance_at_cell_edges(step: int) -> None:
+    """A bilinear table's slope jumps at cell edges, where no curvature bound holds:
+    points within ±3 µm of every edge still solve x = B(u) + T(x) to the tolerance
+    (against the plain iteration run to its limit)."""
+    plate = camera_plate(13, 19)
+    device = SimulatedDevice.camera_lens("brown-barrel", plate)
+    sim = simulate_plate(plate, device, noise_um=0.5, seed=3)
+    model = fit_combined(node_data(sim), 3, "legendre", step, "lsq", base="radial")
+    lat, tab = model.lattice, model._patches
+    x0, x1, y0, y1 = lat.rect
+    rng = np.random.default_rng(0)
+    blocks = []
+    for off in np.linspace(-3e-3, 3e-3, 61):
+        for e in lat.x0 + tab.idx_x[1:-1] * lat.step_x:
+            blocks.append(np.column_stack([np.full(50, e + off), rng.uniform(y0, y1, 50)]))
+        for e in lat.y0 + tab.idx_y[1:-1] * lat.step_y:
+            blocks.append(np.column_stack([rng.uniform(x0, x1, 50), np.full(50, e + off)]))
+    xy = np.vstack(blocks)
+    uv = model.inverse(xy, exact=True).points
+    x = model.forward(uv).points
+    b = model.forward_base(uv)
+    ref = b.copy()
+    for _ in range(60):
+        d = np.zeros_like(ref)
+        model.forward_table.add_to(lat, ref, d)
+        ref = b + d
+    assert np.abs(x - ref).max() <= model._fixed_point_tol
+
+
 def test_inverse_is_polynomial_plus_table(scanner) -> None:
     model = fit_combined(node_data(scanner), 3, "chebyshev", 2, "lsq")
     xy = points_on_plate(scanner.plate, 100, seed=6)

@@ -10,6 +10,7 @@ evaluates the base, then solves the fixed point on the residual map's patches.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -96,7 +97,11 @@ class CombinedModel(CalibrationModel):
         object.__setattr__(self, "_patches", patches)
         lip = 0.0 if patches is None else contraction_bound(patches, self.lattice)
         object.__setattr__(self, "_contraction", lip)
-        curv = 0.0 if patches is None else curvature_bound(patches, self.lattice)
+        # A bilinear table's slope jumps from cell to cell: no bound on T″ holds across
+        # cells, so its Newton step is always checked (the spline is C² across them).
+        curv = math.inf
+        if patches is not None and not isinstance(table, ResidualTable):
+            curv = curvature_bound(patches, self.lattice)
         object.__setattr__(self, "_curvature", curv)
 
     @property
