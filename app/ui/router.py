@@ -34,6 +34,7 @@ from app.calibrations import service as calibrations
 from app.core.db import Database, ReadSession
 from app.core.errors import AppError, calibration_error_problem
 from app.core.idempotency import Idempotency
+from app.core.inputs import MAX_DB_INT
 from app.core.responses import cached_response, dumps, etag_matches
 from app.devices import service as devices
 from app.devices.schemas import DeviceCreate, DevicePatch
@@ -548,7 +549,9 @@ def _activate(
         )
 
 
-Before = Annotated[int | None, Query(ge=1, le=2**63 - 1)]
+#: An audit event's id, as the API's cursor takes it: beyond a database integer is a 422,
+#: never PostgreSQL's "integer out of range".
+Before = Annotated[int | None, Query(ge=1, le=MAX_DB_INT)]
 
 
 @router.get("/ui/devices/{device_id}/audit")

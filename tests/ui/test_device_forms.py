@@ -9,6 +9,8 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
+from app.core.inputs import MAX_DB_INT
+from app.core.pagination import encode_cursor
 from app.ui import forms
 from app.ui.service import ratio_digits, stability_table, threshold_digits
 from tests.conftest import ADMIN, Keys, make_device, simulated, unique_id, upload
@@ -238,6 +240,26 @@ def test_audit_log_pages_show_key_labels_and_reasons(
     assert made and '>test operator</span> <span class="muted">(operator)</span>' in (made.group(0))
     assert browsers.reader.get("/ui/devices/no-such/audit").status_code == 404
     assert browsers.reader.get(f"/ui/devices/{device}/audit?before=0").status_code == 422
+
+
+def test_an_audit_cursor_beyond_a_database_integer_is_a_422_as_the_apis(
+    browsers: Browsers, client: TestClient
+) -> None:
+    """The id is a 32-bit column: PostgreSQL refused 3000000000 ("integer out of range")."""
+    device = make_device(client)
+    beyond = MAX_DB_INT + 1
+    api_page = client.get(
+        f"/v1/devices/{device}/audit", params={"cursor": encode_cursor(beyond)}, headers=ADMIN
+    )
+    assert api_page.status_code == 422
+    for path in (f"/ui/devices/{device}/audit", "/ui/audit"):
+        for before in (beyond, 3_000_000_000):
+            r = browsers.admin.get(path, params={"before": before})
+            assert r.status_code == 422 and r.headers["content-type"].startswith("text/html")
+            assert "invalid request: query.before" in r.text
+        last = browsers.admin.get(path, params={"before": MAX_DB_INT})
+        assert last.status_code == 200
+        assert '<tr data-action="device.create">' in last.text
 
 
 def test_the_service_audit_log_is_for_admins_and_shows_key_events(
