@@ -746,9 +746,12 @@ def find_outliers(
             break
         hits = np.flatnonzero(rnd.t > threshold(n))
         hits = hits[np.argsort(-rnd.t[hits], kind="stable")]
-        if hits.size == 0:
+        full_house = out.size >= max_count  # as many as may be listed: count no more
+        if hits.size == 0 or full_house:
             if not batched:
                 break
+            # Nodes that left together are judged again, each as if put back alone,
+            # before they count (also before they reach the cap and reject a fit).
             residual, h = full.left_out(out)
             t = rnd.put_back(residual, h, rows0[out], cols0[out])
             found = {int(k): (residual[j], float(t[j])) for j, k in enumerate(out)}
@@ -766,7 +769,7 @@ def find_outliers(
             out = np.concatenate([out, at])
         data = original.without(rows0[out], cols0[out])
         cv = cross_validate(data, params)
-        if out.size >= max_count:
+        if out.size >= max_count and not batched:
             break
         e, rows, cols = cv.forward, cv.rows, cv.cols
         leverage = _round_leverage(full, out, data, params)

@@ -297,6 +297,24 @@ def test_rounds_find_what_one_node_a_round_finds(sim, batched, confirmed, monkey
     np.testing.assert_array_equal(cv.forward, cross_validate(cleaned, POLY5).forward)
 
 
+def test_crosses_that_reach_the_cap_together_are_confirmed_first(monkeypatch) -> None:
+    """Three crosses, at most two listed (the cap that rejects a calibration): the two
+    that leave together are judged again before they count."""
+    judged: list[int] = []
+    put_back = unc._Round.put_back
+
+    def spy(self, residual, *args):  # type: ignore[no-untyped-def]
+        judged.append(len(residual))
+        return put_back(self, residual, *args)
+
+    monkeypatch.setattr(unc._Round, "put_back", spy)
+    sim = _misplaced(11)
+    found, _, _ = unc.find_outliers(NodeData.of_measurement(sim.measurement), POLY5, 2)
+    assert judged == [2]
+    truth = set(map(tuple, sim.outlier_nodes.tolist()))
+    assert len(found) == 2 and {(o.row, o.col) for o in found} <= truth
+
+
 def test_a_rejected_cross_leaves_the_fit_of_the_plate_without_it() -> None:
     """reject: the report (held-out figures, residuals, uncertainty) is that of the same
     plate with the crosses found unread, fitted with outliers kept."""
