@@ -787,15 +787,7 @@ async def edit_device(device_id: str, request: Request, who: Admin) -> Response:
     errors = errors or forms.profile_errors(profile)
     db: Database = request.app.state.db
     current = await run_in_threadpool(_device_summary, db, device_id)
-    changes: dict[str, Any] = {
-        k: v
-        for k, v in (
-            ("name", fields["name"]),
-            ("description", fields["description"]),
-            ("profile", profile),
-        )
-        if v != current[k]
-    }
+    changes = _edits(fields, profile, current)
     patch = None
     try:
         patch = DevicePatch(**changes)
@@ -819,6 +811,22 @@ async def edit_device(device_id: str, request: Request, who: Admin) -> Response:
         )
     outcome = "saved" if changes else "unchanged"
     return RedirectResponse(f"/ui/devices/{device_id}?saved={outcome}", status_code=303)
+
+
+def _edits(
+    fields: Mapping[str, str], profile: dict[str, Any], current: Mapping[str, Any]
+) -> dict[str, Any]:
+    """What the edit form changes. The form trims its inputs and leaves a null profile
+    field empty, so each stored value is compared as the form shows and reads it back:
+    saving the form untouched changes nothing and writes no audit event."""
+    shown, _errors = forms.parse_profile(forms.profile_inputs(current["profile"]))
+    stored = {
+        "name": current["name"].strip(),
+        "description": current["description"].strip(),
+        "profile": shown,
+    }
+    edited = {"name": fields["name"], "description": fields["description"], "profile": profile}
+    return {k: v for k, v in edited.items() if v != stored[k]}
 
 
 def _device_summary(db: Database, device_id: str) -> dict[str, Any]:

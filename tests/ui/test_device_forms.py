@@ -4,6 +4,7 @@ selection table of an ``auto`` fit, and the stability table's digits."""
 from __future__ import annotations
 
 import re
+from html.parser import HTMLParser
 from typing import Any
 
 import pytest
@@ -197,6 +198,80 @@ def test_a_bad_edit_rerenders_with_the_error_and_changes_nothing(
     assert errors["name"].startswith("name: String should have at least 1 character")
     assert 'value="0.7"' in r.text
     assert api(client, f"/v1/devices/{device}")["profile"] == {"preset": "scanner"}
+
+
+class FormValues(HTMLParser):
+    """The values a browser submits from a page's form: inputs, textareas and the
+    selected option of each select."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.values: dict[str, str] = {}
+        self._textarea: str | None = None
+        self._select: str | None = None
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        a = {k: v or "" for k, v in attrs}
+        if tag == "input" and "name" in a:
+            self.values[a["name"]] = a.get("value", "")
+        elif tag == "textarea":
+            self._textarea = a["name"]
+            self.values[a["name"]] = ""
+        elif tag == "select":
+            self._select = a["name"]
+        elif tag == "option" and self._select and "selected" in a:
+            self.values[self._select] = a["value"]
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag == "textarea":
+            self._textarea = None
+        elif tag == "select":
+            self._select = None
+
+    def handle_data(self, data: str) -> None:
+        if self._textarea:
+            self.values[self._textarea] += data
+
+
+def form_values(html: str) -> dict[str, str]:
+    parser = FormValues()
+    parser.feed(html)
+    return parser.values
+
+
+def test_saving_the_edit_form_untouched_changes_nothing_and_writes_no_audit_event(
+    browsers: Browsers, client: TestClient
+) -> None:
+    """The form trims its inputs and shows a null profile field empty: a description with
+    surrounding spaces and a null threshold read as changes and were audited."""
+    profile = {"preset": "scanner", "degree": 4, "max_s_r_um": None, "max_r_max_um": 2}
+    device = make_device(client, profile, name="Film scanner C", description="  hall B  \n")
+    stored = api(client, f"/v1/devices/{device}")
+    assert (stored["description"], stored["profile"]) == ("  hall B  \n", profile)
+    events = api(client, f"/v1/devices/{device}/audit")["items"]
+    page = browsers.admin.get(f"/ui/devices/{device}/edit")
+    form = form_values(page.text)
+    assert (form["name"], form["description"], form["max_s_r_um"]) == (
+        "Film scanner C",
+        "  hall B  \n",
+        "",
+    )
+    r = browsers.admin.post(f"/ui/devices/{device}/edit", data=form)
+    assert r.status_code == 303 and r.headers["location"].endswith("?saved=unchanged")
+    assert api(client, f"/v1/devices/{device}") == stored
+    assert api(client, f"/v1/devices/{device}/audit")["items"] == events
+
+    # A real edit is still one, and only what was edited is recorded.
+    r = browsers.admin.post(f"/ui/devices/{device}/edit", data={**form, "description": "hall C"})
+    assert r.status_code == 303 and r.headers["location"].endswith("?saved=saved")
+    changed = api(client, f"/v1/devices/{device}")
+    assert (changed["description"], changed["profile"]) == ("hall C", profile)
+    latest = api(client, f"/v1/devices/{device}/audit")["items"]
+    assert len(latest) == len(events) + 1 and latest[0]["action"] == "device.update"
+    assert latest[0]["data"] == {
+        "before": {"description": "  hall B  \n"},
+        "after": {"description": "hall C"},
+    }
 
 
 # ----------------------------------------------------------------------------- audit log
