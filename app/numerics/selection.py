@@ -6,7 +6,7 @@ small plates and 10 folds on large ones). The best candidate has the lowest
 cross-validated forward s_R. Another candidate counts as tied with it when their
 difference is within the cross-validation's own standard error — the paired
 difference of the per-node squared errors, whose mean must exceed its standard
-error for the best to count as better. On a plate read more than once, tied
+error for the best to count as better. On a plate read at least three times, tied
 candidates are then judged against held-out repetitions at full density
 (:func:`.crossval.repetition_errors`), which node folds cannot do for a residual
 map; among those within that check's standard error of its best — or among all
@@ -30,6 +30,7 @@ from .crossval import CrossValidation, cross_validate, repetition_errors, scheme
 from .errors import CalibrationError, ParameterError
 from .lattice import NodeData
 from .methods import fit_model
+from .models.base import BoolArray
 from .params import FitParams
 from .plate import Measurement
 from .poly import FloatArray
@@ -48,12 +49,20 @@ CANDIDATE_KEYS = (
     "combined_base",
     "residual_interpolant",
 )
+#: Repetitions needed before they break ties: with two, each fold would fit on one
+#: reading, whose noise the spline's smoothing cannot know (the calibration's can).
+MIN_REPETITIONS = 3
+#: At most this many tied candidates are checked against held-out repetitions.
+MAX_REPETITION_CHECKS = 8
+#: Share of the nodes left out of that check where the candidates disagree most.
+DISPUTED_SHARE = 0.02
 TIE_RULE = (
     "tied with the best when the mean paired difference of squared held-out errors "
-    "is within its standard error; among tied candidates, on a plate read more than "
-    "once, the lowest error against held-out repetitions (fitted at full density on "
-    "the others; candidates within its standard error of it are tied again), and the "
-    "simplest of those wins"
+    "is within its standard error; among tied candidates, on a plate read at least "
+    "three times, the lowest error against held-out repetitions (fitted at full "
+    "density on the others, the 8 tied candidates of lowest held-out error, the 2 % "
+    "of nodes where they disagree most left out; candidates within its standard "
+    "error of it are tied again), and the simplest of those wins"
 )
 
 
@@ -228,20 +237,25 @@ def _tie_break(
 ) -> TieBreak:
     """How tied candidates are told apart: by held-out repetitions where the plate has
     them (else, and among candidates those tie too, the simplest wins)."""
-    if measurement.repetitions < 2:
+    if measurement.repetitions < MIN_REPETITIONS:
         return lambda tied: _simplest(rows, tied)
 
     def by_repetitions(tied: list[int]) -> int:
         if len(tied) < 2:
             return tied[0]
+        # Bounded cost: the tied candidates with the lowest held-out node error.
+        checked = sorted(tied, key=lambda i: (rows[i]["cv"]["forward"]["s_R"], i))
         errors: dict[int, FloatArray] = {}
-        for i in tied:
+        for i in checked[:MAX_REPETITION_CHECKS]:
             try:
                 errors[i] = repetition_errors(measurement, resolved[i])
             except CalibrationError:
                 continue
+        if len(errors) < 2:
+            return _simplest(rows, tied)
         common = np.logical_and.reduce([np.isfinite(e) for e in errors.values()])
-        if len(errors) < 2 or common.sum() < 2:
+        common &= ~_disputed(errors, common)
+        if common.sum() < 2:
             return _simplest(rows, tied)
         sq = {i: e[common] for i, e in errors.items()}
         for i, e in sq.items():
@@ -250,6 +264,22 @@ def _tie_break(
         return _simplest(rows, [i for i in sq if _within_se(sq[i] - sq[lowest])])
 
     return by_repetitions
+
+
+def _disputed(errors: dict[int, FloatArray], common: BoolArray) -> BoolArray:
+    """The 2 % of nodes (none below 50) where the candidates' errors differ most.
+
+    A misplaced cross is misplaced in every reading: a candidate that follows it would
+    predict its held-out readings best there, and win for the plate's error, not the
+    device's (the misplaced-cross test runs on the chosen model, after the choice).
+    """
+    stack = np.stack([np.where(common, e, 0.0) for e in errors.values()])
+    spread = stack.max(axis=0) - stack.min(axis=0)
+    drop = int(DISPUTED_SHARE * common.sum())
+    out = np.zeros_like(common)
+    if drop > 0:
+        out.flat[np.argsort(spread, axis=None)[-drop:]] = True
+    return out
 
 
 def _within_se(d: FloatArray) -> bool:

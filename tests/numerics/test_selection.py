@@ -210,3 +210,26 @@ def test_on_a_repeated_plate_the_repetitions_break_ties() -> None:
         errors[reps] = (result.params.method, float(np.sqrt(np.mean(err**2))))
     assert errors[5][0] == "combined" and errors[5][1] < 1.5  # measured 1.06 µm
     assert errors[1][0] == "radial" and errors[1][1] > 2.0  # the simplest: 2.4 µm
+
+
+def test_two_readings_do_not_break_ties() -> None:
+    """Read twice, each fold would fit one reading: the simplest tied candidate wins."""
+    plate = Plate(9, 9, 20.0, 20.0)
+    sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate), repetitions=2, seed=14)
+    rows = fit(sim.measurement, FitParams(method="auto")).report["selection"]["candidates"]
+    tied = [r for r in rows if r["tied_with_best"]]
+    assert len(tied) > 1 and not any("repetition_check" in r for r in tied)
+
+
+def test_the_nodes_where_candidates_disagree_most_are_left_out() -> None:
+    """2 % of the nodes (here 2 of 100): a cross misplaced in every reading is where a
+    smooth candidate and one that follows it differ most."""
+    from app.numerics.selection import _disputed
+
+    rng = np.random.default_rng(0)
+    smooth, follows = rng.uniform(1.0, 2.0, (10, 10)), rng.uniform(1.0, 2.0, (10, 10))
+    smooth[3, 4], smooth[7, 7] = 1600.0, 900.0  # 40 µm and 30 µm off, squared
+    common = np.ones((10, 10), bool)
+    out = _disputed({0: smooth, 1: follows}, common)
+    assert sorted(map(tuple, np.argwhere(out).tolist())) == [(3, 4), (7, 7)]
+    assert not _disputed({0: smooth[:7, :7], 1: follows[:7, :7]}, common[:7, :7]).any()
