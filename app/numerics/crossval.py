@@ -111,7 +111,7 @@ def cross_validate(data: NodeData, params: FitParams) -> CrossValidation:
     return _refit(data, params)
 
 
-def _held_out(Q: FloatArray, ew: FloatArray, folds: NDArray[np.int64]) -> FloatArray:
+def held_out_residuals(Q: FloatArray, ew: FloatArray, folds: NDArray[np.int64]) -> FloatArray:
     """(I − H_FF)⁻¹ e_F per fold, for weighted residuals ``ew`` (m, c) of the rows of a
     weighted design with orthonormal basis ``Q`` (m, p); NaN for a fold the rest cannot
     predict (leverage 1).
@@ -151,7 +151,7 @@ def _poly(data: NodeData, params: FitParams) -> CrossValidation:
     for inputs, res in ((U, X - model.forward(U).points), (X, U - model.inverse(X).points)):
         s, t = Window.of(inputs).normalise(inputs)
         Q = _orthonormal(vander2d(s, t, params.degree, "legendre") * sw[:, None])
-        out.append(_held_out(Q, res * sw[:, None], folds) / sw[:, None])
+        out.append(held_out_residuals(Q, res * sw[:, None], folds) / sw[:, None])
     return CrossValidation(out[0] * UM_PER_MM, out[1], rows, cols, "closed form", data.shape)
 
 
@@ -166,7 +166,7 @@ def _radial(data: NodeData, params: FitParams) -> CrossValidation:
         # Rows: the x residuals of every node, then the y residuals; a node's fold
         # holds both of its rows.
         held = (
-            _held_out(
+            held_out_residuals(
                 _orthonormal(fit.jacobian), fit.weighted_residuals[:, None], np.tile(folds, 2)
             )[:, 0]
             / fit.sqrt_weights
@@ -231,6 +231,7 @@ __all__ = [
     "CrossValidation",
     "cross_validate",
     "fold_ids",
+    "held_out_residuals",
     "repetition_errors",
     "scheme",
 ]

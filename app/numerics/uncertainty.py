@@ -65,7 +65,7 @@ from numpy.typing import NDArray
 
 from . import kernel_calls
 from .bases import vander2d
-from .crossval import CrossValidation, _held_out, cross_validate, fold_ids
+from .crossval import CrossValidation, cross_validate, fold_ids, held_out_residuals
 from .errors import CalibrationError
 from .lattice import Lattice, NodeData
 from .models import CalibrationModel
@@ -581,7 +581,7 @@ class _LeaveOut:
         """(n, 2) forward held-out residuals, µm: the cross-validation's own folds and
         closed form (``crossval``), on this fit."""
         folds = fold_ids(self.n)
-        ew = _held_out(self.q, self.e, folds if self.linear else np.tile(folds, 2))
+        ew = held_out_residuals(self.q, self.e, folds if self.linear else np.tile(folds, 2))
         return self._to_um(ew, np.arange(self.q.shape[0]))
 
     def leverage_without(self, nodes: IntArray) -> FloatArray:
