@@ -27,11 +27,14 @@ import orjson
 from matplotlib.figure import Figure
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
+from starlette.requests import Request
+from starlette.responses import Response
 
 from app.auth.models import ApiKey
 from app.calibrations import service
 from app.calibrations.models import Activation
 from app.core.caching import RenderCache
+from app.core.responses import cached_response
 from app.devices import service as devices
 from app.grids.models import Grid
 from app.plots import plot_pixels, render_pdf
@@ -208,6 +211,20 @@ _cache: RenderCache[bytes] = RenderCache(CACHE_SIZE)
 def pdf(cert: Certificate) -> bytes:
     """The certificate as PDF bytes, rendered once per record and process."""
     return _cache.get_or_render(cert.etag, lambda: render(cert))
+
+
+def response(request: Request, cert: Certificate) -> Response:
+    """The certificate as the API and the history browser serve it: a PDF attachment
+    named for the record under its ETag, or a 304 (nothing rendered) when the client has it."""
+    return cached_response(
+        request,
+        cert.etag,
+        lambda: Response(
+            pdf(cert),
+            media_type="application/pdf",
+            headers={"Content-Disposition": f'attachment; filename="{cert.filename}"'},
+        ),
+    )
 
 
 def render(cert: Certificate) -> bytes:

@@ -232,15 +232,7 @@ def get_certificate(
     """The calibration certificate (PDF): device, plate, method and parameters, fit-node and
     cross-validated figures against the thresholds, validity, who and when, hashes, plots."""
     cert = certificate.gather(session, device_id, existing_version(device_id, version))
-    return cached_response(
-        request,
-        cert.etag,
-        lambda: Response(
-            certificate.pdf(cert),
-            media_type="application/pdf",
-            headers={"Content-Disposition": f'attachment; filename="{cert.filename}"'},
-        ),
-    )
+    return certificate.response(request, cert)
 
 
 @router.post(

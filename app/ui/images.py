@@ -14,14 +14,14 @@ from collections.abc import Callable
 from fastapi import Request
 from starlette.responses import Response
 
+from app.calibrations.plots import MEDIA_TYPES
 from app.core.caching import RenderCache
 from app.core.responses import etag_matches
 
-MEDIA_TYPES = {"svg": "image/svg+xml", "png": "image/png"}
 #: Browsers may keep an immutable image a day without asking again.
 IMMUTABLE_MAX_AGE = 86_400
 
-__all__ = ["IMMUTABLE_MAX_AGE", "MEDIA_TYPES", "RenderCache", "digest", "image_response"]
+__all__ = ["IMMUTABLE_MAX_AGE", "RenderCache", "digest", "image_response"]
 
 
 def digest(*parts: object) -> str:

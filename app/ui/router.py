@@ -35,7 +35,7 @@ from app.core.db import Database, ReadSession
 from app.core.errors import AppError, calibration_error_problem
 from app.core.idempotency import Idempotency
 from app.core.inputs import MAX_DB_INT
-from app.core.responses import cached_response, dumps, etag_matches
+from app.core.responses import dumps, etag_matches
 from app.devices import service as devices
 from app.devices.schemas import DeviceCreate, DevicePatch
 from app.grids import parsing
@@ -491,16 +491,7 @@ def certificate_download(
     device_id: str, version: int, request: Request, session: ReadSession, _: Reader
 ) -> Response:
     """The API's certificate, for a signed-in browser."""
-    cert = certificate.gather(session, device_id, version)
-    return cached_response(
-        request,
-        cert.etag,
-        lambda: Response(
-            certificate.pdf(cert),
-            media_type="application/pdf",
-            headers={"Content-Disposition": f'attachment; filename="{cert.filename}"'},
-        ),
-    )
+    return certificate.response(request, certificate.gather(session, device_id, version))
 
 
 @router.post("/ui/devices/{device_id}/calibrations/{version}/activate")

@@ -29,9 +29,19 @@ def test_the_calibration_page_links_the_certificate_and_it_is_the_apis(
     served = client.get(
         f"/v1/devices/{seeded.device}/calibrations/2/certificate.pdf", headers=ADMIN
     )
-    assert r.content == served.content and r.headers["etag"] == served.headers["etag"]
+    assert r.content == served.content
+    # One response rule for both (app.calibrations.certificate.response), 304s included.
+    shown = ("content-type", "content-disposition", "etag", "cache-control")
+    assert {h: r.headers[h] for h in shown} == {h: served.headers[h] for h in shown}
     again = browsers.reader.get(link.group(1), headers={"If-None-Match": r.headers["etag"]})
-    assert again.status_code == 304
+    served_again = client.get(
+        f"/v1/devices/{seeded.device}/calibrations/2/certificate.pdf",
+        headers={**ADMIN, "If-None-Match": r.headers["etag"]},
+    )
+    assert again.status_code == served_again.status_code == 304
+    assert again.content == served_again.content == b""
+    for h in ("etag", "cache-control"):
+        assert again.headers[h] == served_again.headers[h] == r.headers[h]
 
 
 def test_the_certificate_needs_sign_in_and_a_version(
