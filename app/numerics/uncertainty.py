@@ -471,9 +471,11 @@ def _own_weight(
     the complete lattice: Σ_ab V_ia² V_jb² / (1 + λ (w_a + w_b)) in the tensor eigenbasis
     of the second-difference penalty."""
     sm = grid_smoother(*shape)
-    vy, vx = sm.Vy[rows] ** 2, sm.Vx[cols] ** 2
+    vy2, vx2 = sm.Vy**2, sm.Vx**2
+    # The whole lattice's weights by two small matrix products, then the nodes asked:
+    # a per-node contraction costs rows·cols per node (30 ms on 49 × 77).
     return np.stack(
-        [np.einsum("ka,ab,kb->k", vy, 1.0 / (1.0 + lam * sm.penalty), vx) for lam in lambdas],
+        [(vy2 @ (1.0 / (1.0 + lam * sm.penalty)) @ vx2.T)[rows, cols] for lam in lambdas],
         axis=1,
     )
 
