@@ -41,6 +41,13 @@ class Principal:
     def has(self, role: str) -> bool:
         return ROLE_RANK[self.role] >= ROLE_RANK[role]
 
+    @property
+    def sees_key_labels(self) -> bool:
+        """Whether other keys' labels and roles may be shown to this caller (the audit log
+        pages, the certificate): admins only, as the keys API lists keys only to them and
+        the audit API names keys by id."""
+        return self.has("admin")
+
 
 def hash_secret(secret: str) -> str:
     return hashlib.sha256(secret.encode()).hexdigest()

@@ -120,7 +120,8 @@ class Certificate:
     covers: tuple[tuple[datetime, datetime | None], ...]
     #: The record as of this time: the device's latest activation, or the creation.
     as_of: datetime
-    #: Key id → label, for the keys named as uploader, creator and activators.
+    #: Key id → label, for the keys named as uploader, creator and activators (empty for
+    #: a caller who may not see labels: the ETag and the cached PDF differ with it).
     key_labels: dict[str, str]
 
     @property
@@ -144,8 +145,12 @@ class Certificate:
         return f"{self.device['id']}-v{self.calibration['version']}-certificate.pdf"
 
 
-def gather(session: Session, device_id: str, version: int) -> Certificate:
-    """The record of calibration ``version`` a certificate shows (404 if there is none)."""
+def gather(
+    session: Session, device_id: str, version: int, *, key_labels: bool = False
+) -> Certificate:
+    """The record of calibration ``version`` a certificate shows (404 if there is none);
+    the keys named by id, with their labels if ``key_labels`` (for an admin: see
+    :attr:`app.auth.service.Principal.sees_key_labels`)."""
     device = devices.get_device(session, device_id)
     cal = service.get_calibration(session, device_id, version, with_report=True)
     grid = session.get(Grid, cal.grid_id)
@@ -165,13 +170,17 @@ def gather(session: Session, device_id: str, version: int) -> Certificate:
         (p.start, p.end) for p in service.validity(session, device_id) if p.calibration_id == cal.id
     )
     keys = {cal.created_by, grid.created_by, *(a.by for a in activations)} - {None}
-    labels = {
-        key_id: label
-        for key_id, label in session.execute(
-            select(ApiKey.id, ApiKey.label).where(ApiKey.id.in_(keys))
-        )
-        if label
-    }
+    labels = (
+        {
+            key_id: label
+            for key_id, label in session.execute(
+                select(ApiKey.id, ApiKey.label).where(ApiKey.id.in_(keys))
+            )
+            if label
+        }
+        if key_labels
+        else {}
+    )
     return Certificate(
         device={
             "id": device.id,

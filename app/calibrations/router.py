@@ -227,11 +227,17 @@ def get_plot(
     },
 )
 def get_certificate(
-    device_id: str, version: int, request: Request, session: ReadSession, _: Reader
+    device_id: str, version: int, request: Request, session: ReadSession, principal: Reader
 ) -> Response:
     """The calibration certificate (PDF): device, plate, method and parameters, fit-node and
-    cross-validated figures against the thresholds, validity, who and when, hashes, plots."""
-    cert = certificate.gather(session, device_id, existing_version(device_id, version))
+    cross-validated figures against the thresholds, validity, who (API keys by id, and their
+    labels for an admin) and when, hashes, plots."""
+    cert = certificate.gather(
+        session,
+        device_id,
+        existing_version(device_id, version),
+        key_labels=principal.sees_key_labels,
+    )
     return certificate.response(request, cert)
 
 

@@ -166,6 +166,10 @@ class Visitor:
     def can(self, role: str) -> bool:
         return self.principal is not None and self.principal.has(role)
 
+    @property
+    def sees_key_labels(self) -> bool:
+        return self.principal is not None and self.principal.sees_key_labels
+
 
 async def visitor(request: Request) -> Visitor:
     state = ui_state(request)
@@ -488,10 +492,11 @@ def activate_form(
 
 @router.get("/ui/devices/{device_id}/calibrations/{version}/certificate.pdf")
 def certificate_download(
-    device_id: str, version: int, request: Request, session: ReadSession, _: Reader
+    device_id: str, version: int, request: Request, session: ReadSession, who: Reader
 ) -> Response:
     """The API's certificate, for a signed-in browser."""
-    return certificate.response(request, certificate.gather(session, device_id, version))
+    cert = certificate.gather(session, device_id, version, key_labels=who.sees_key_labels)
+    return certificate.response(request, cert)
 
 
 @router.post("/ui/devices/{device_id}/calibrations/{version}/activate")
@@ -551,7 +556,7 @@ def device_audit_page(
 ) -> Response:
     """The device's audit log: activations with their reasons, profile changes."""
     device = devices.get_device(session, device_id)
-    page = service.audit_page(session, device_id, before=before)
+    page = service.audit_page(session, device_id, before=before, key_labels=who.sees_key_labels)
     return render(request, who, "audit.html", {"device": device, "page": page, "before": before})
 
 
@@ -560,7 +565,7 @@ def audit_log_page(
     request: Request, session: ReadSession, who: Admin, before: Before = None
 ) -> Response:
     """Every audit event, key management included (admins, as the keys API)."""
-    page = service.audit_page(session, None, before=before)
+    page = service.audit_page(session, None, before=before, key_labels=True)
     return render(request, who, "audit.html", {"device": None, "page": page, "before": before})
 
 

@@ -796,6 +796,8 @@ class AuditPage:
     rows: list[AuditRow]
     #: The ``before`` of the next (older) page, or None on the last.
     older: int | None
+    #: Whether the rows carry the keys' labels and roles (else only their ids).
+    key_labels: bool
 
 
 def _value(value: Any) -> str:
@@ -848,9 +850,16 @@ def audit_details(action: str, data: Mapping[str, Any]) -> list[str]:
 
 
 def audit_page(
-    session: Session, device_id: str | None, *, before: int | None, limit: int = AUDIT_PAGE
+    session: Session,
+    device_id: str | None,
+    *,
+    before: int | None,
+    key_labels: bool,
+    limit: int = AUDIT_PAGE,
 ) -> AuditPage:
-    """Newest first, ``limit`` events older than ``before``; a device's, or every event."""
+    """Newest first, ``limit`` events older than ``before``; a device's, or every event.
+    The keys that acted are named by id, with their labels and roles if ``key_labels``
+    (for an admin, as the keys API)."""
     query = select(AuditEvent, ApiKey.label, ApiKey.role).outerjoin(
         ApiKey, ApiKey.id == AuditEvent.actor
     )
@@ -868,14 +877,14 @@ def audit_page(
             action_label=AUDIT_ACTIONS.get(event.action, event.action),
             device_id=event.device_id,
             actor=event.actor,
-            actor_label=label,
-            actor_role=role,
+            actor_label=label if key_labels else None,
+            actor_role=role if key_labels else None,
             details=audit_details(event.action, event.data or {}),
             reason=(event.data or {}).get("reason"),
         )
         for event, label, role in found[:limit]
     ]
-    return AuditPage(rows, rows[-1].id if len(found) > limit else None)
+    return AuditPage(rows, rows[-1].id if len(found) > limit else None, key_labels)
 
 
 # ----------------------------------------------------------------------------- compare

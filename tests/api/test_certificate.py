@@ -216,3 +216,30 @@ def test_user_text_with_dollar_signs_is_printed_as_written(client: TestClient) -
     assert r"by A. $\alpha$ Operator" in text
     assert "note paid $5 and $6 per plate" in text
     assert rf"by key {key['id']} (bench $\beta$ key)" in text
+
+
+def test_key_labels_are_on_an_admins_certificate_only(client: TestClient, keys: Keys) -> None:
+    """As the audit API (key ids to every role) and the keys API (admins only): a reader's
+    or an operator's certificate names keys by id, an admin's adds their labels."""
+    device = make_device(client, {"preset": "scanner"})
+    upload(client, device, headers=keys.operator)
+    operator = client.get(f"/v1/devices/{device}/calibrations/1", headers=keys.reader).json()[
+        "created_by"
+    ]
+    by_id = re.compile(rf"^created .* by key {operator}$", re.MULTILINE)
+    copies = {}
+    for role, headers in (("reader", keys.reader), ("operator", keys.operator), ("admin", ADMIN)):
+        r = get_certificate(client, device, 1, headers)
+        assert r.status_code == 200, r.text
+        copies[role] = r
+    for role in ("reader", "operator"):
+        text = text_of(copies[role].content)
+        assert by_id.search(text) and "test operator" not in text, role
+    assert copies["reader"].content == copies["operator"].content
+    text = text_of(copies["admin"].content)
+    assert f"by key {operator} (test operator)" in text and not by_id.search(text)
+    # Each copy has its own ETag: a reader holding the admin's is sent the reader's.
+    assert copies["admin"].headers["etag"] != copies["reader"].headers["etag"]
+    etag = copies["admin"].headers["etag"]
+    again = get_certificate(client, device, 1, {**keys.reader, "If-None-Match": etag})
+    assert again.status_code == 200 and again.content == copies["reader"].content

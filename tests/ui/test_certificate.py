@@ -7,12 +7,12 @@ import re
 from fastapi.testclient import TestClient
 
 from tests.api.test_certificate import text_of
-from tests.conftest import ADMIN, make_device, upload
+from tests.conftest import ADMIN, Keys, make_device, upload
 from tests.ui.conftest import Browsers, Seeded, browser
 
 
 def test_the_calibration_page_links_the_certificate_and_it_is_the_apis(
-    browsers: Browsers, seeded: Seeded, client: TestClient
+    browsers: Browsers, seeded: Seeded, client: TestClient, keys: Keys
 ) -> None:
     base = f"/ui/devices/{seeded.device}/calibrations/2"
     page = browsers.reader.get(base)
@@ -26,18 +26,18 @@ def test_the_calibration_page_links_the_certificate_and_it_is_the_apis(
     assert r.status_code == 200 and r.headers["content-type"] == "application/pdf"
     name = f"{seeded.device}-v2-certificate.pdf"
     assert r.headers["content-disposition"] == f'attachment; filename="{name}"'
-    served = client.get(
-        f"/v1/devices/{seeded.device}/calibrations/2/certificate.pdf", headers=ADMIN
-    )
+    api_path = f"/v1/devices/{seeded.device}/calibrations/2/certificate.pdf"
+    served = client.get(api_path, headers=keys.reader)  # the reader's copy: keys by id
     assert r.content == served.content
+    as_admin = browsers.admin.get(link.group(1))  # the admin's, with the keys' labels
+    assert as_admin.content == client.get(api_path, headers=ADMIN).content != r.content
+    assert "by key key_env_admin (CALIB_ADMIN_KEY)" in text_of(as_admin.content)
+    assert "CALIB_ADMIN_KEY" not in text_of(r.content)
     # One response rule for both (app.calibrations.certificate.response), 304s included.
     shown = ("content-type", "content-disposition", "etag", "cache-control")
     assert {h: r.headers[h] for h in shown} == {h: served.headers[h] for h in shown}
     again = browsers.reader.get(link.group(1), headers={"If-None-Match": r.headers["etag"]})
-    served_again = client.get(
-        f"/v1/devices/{seeded.device}/calibrations/2/certificate.pdf",
-        headers={**ADMIN, "If-None-Match": r.headers["etag"]},
-    )
+    served_again = client.get(api_path, headers={**keys.reader, "If-None-Match": r.headers["etag"]})
     assert again.status_code == served_again.status_code == 304
     assert again.content == served_again.content == b""
     for h in ("etag", "cache-control"):

@@ -180,7 +180,9 @@ def test_admin_edits_the_profile_and_the_audit_log_shows_it(
     assert "profile changed" in text
     assert "name: test device → renamed" in text
     assert "profile.degree: — → 3" in text and "profile.max_s_r_um: 3 → —" in text
-    assert 'title="key key_env_admin">CALIB_ADMIN_KEY</span>' in text
+    assert '<td class="actor"><code>key_env_admin</code></td>' in text  # a reader: by id
+    admin_log = browsers.admin.get(f"/ui/devices/{device}/audit").text
+    assert 'title="key key_env_admin">CALIB_ADMIN_KEY</span>' in admin_log
 
 
 def test_a_bad_edit_rerenders_with_the_error_and_changes_nothing(
@@ -277,7 +279,7 @@ def test_saving_the_edit_form_untouched_changes_nothing_and_writes_no_audit_even
 # ----------------------------------------------------------------------------- audit log
 
 
-def test_audit_log_pages_show_key_labels_and_reasons(
+def test_audit_log_pages_show_reasons_and_keys_by_label_to_admins(
     browsers: Browsers, client: TestClient, keys: Keys
 ) -> None:
     device = make_device(client, {"preset": "scanner", "auto_activate": False})
@@ -312,9 +314,58 @@ def test_audit_log_pages_show_key_labels_and_reasons(
     assert '<td class="reason">first plate</td>' in activation.group(0)
     assert "v1 made active" in activation.group(0)
     made = re.search(r'<tr data-action="calibration.create">.*?</tr>', second.text, re.S)
-    assert made and '>test operator</span> <span class="muted">(operator)</span>' in (made.group(0))
+    operator = next(e["actor"] for e in events if e["action"] == "calibration.create")
+    assert made and f'<td class="actor"><code>{operator}</code></td>' in made.group(0)
+    as_admin = browsers.admin.get(older.group(1)).text
+    made = re.search(r'<tr data-action="calibration.create">.*?</tr>', as_admin, re.S)
+    assert made and '>test operator</span> <span class="muted">(operator)</span>' in made.group(0)
     assert browsers.reader.get("/ui/devices/no-such/audit").status_code == 404
     assert browsers.reader.get(f"/ui/devices/{device}/audit?before=0").status_code == 422
+
+
+def test_key_labels_and_roles_are_shown_to_admins_only_as_the_api_does(
+    browsers: Browsers, client: TestClient, keys: Keys
+) -> None:
+    """The audit API names keys by id to every role and the keys API lists them to admins
+    only: the audit page shows labels and roles to admins, key ids to the others."""
+    device = make_device(client, {"preset": "scanner"})
+    upload(client, device, simulated(seed=4), headers=keys.operator)
+    r = client.get(f"/v1/devices/{device}/audit", headers=keys.reader)
+    assert r.status_code == 200
+    events = r.json()["items"]
+    assert all(set(e) == {"id", "action", "actor", "at", "data"} for e in events)
+    assert "test operator" not in r.text and "CALIB_ADMIN_KEY" not in r.text
+    operator = next(e["actor"] for e in events if e["action"] == "calibration.create")
+    assert client.get("/v1/keys", headers=keys.reader).status_code == 403
+
+    def actors(web: TestClient) -> tuple[str, dict[str, str]]:
+        page = web.get(f"/ui/devices/{device}/audit")
+        assert page.status_code == 200
+        rows = re.findall(
+            r'<tr data-action="([\w.]+)">.*?<td class="actor">(.*?)</td>', page.text, re.S
+        )
+        return page.text, dict(rows)
+
+    for web in (browsers.reader, browsers.operator):
+        text, cells = actors(web)
+        assert cells == {
+            "calibration.activate": f"<code>{operator}</code>",  # accepted, so activated
+            "calibration.create": f"<code>{operator}</code>",
+            "device.create": "<code>key_env_admin</code>",
+        }
+        assert "by its id (labels and roles are shown to admins, who manage the keys)" in text
+        assert "test operator" not in text and "CALIB_ADMIN_KEY" not in text
+    text, cells = actors(browsers.admin)
+    by_operator = (
+        f'<span title="key {operator}">test operator</span> <span class="muted">(operator)</span>'
+    )
+    assert cells == {
+        "calibration.activate": by_operator,
+        "calibration.create": by_operator,
+        "device.create": '<span title="key key_env_admin">CALIB_ADMIN_KEY</span> '
+        '<span class="muted">(admin)</span>',
+    }
+    assert "by its label and role." in text
 
 
 def test_an_audit_cursor_beyond_a_database_integer_is_a_422_as_the_apis(
