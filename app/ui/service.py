@@ -641,6 +641,10 @@ class SelectionRow:
     chosen: bool
     points_per_s: float | None
     error: str | None
+    #: s_R against held-out repetitions (µm), for the tied candidates a plate read more
+    #: than once was checked on; None for the others.
+    repetition_s_r: float | None = None
+    repetition_nodes: int | None = None
 
 
 @dataclass(frozen=True)
@@ -651,11 +655,31 @@ class SelectionView:
     chosen: str | None
     rows: list[SelectionRow]
 
+    @property
+    def repetition_check(self) -> bool:
+        """Whether the repetitions broke a tie (a column of their s_R is shown)."""
+        return any(row.repetition_s_r is not None for row in self.rows)
+
+    @property
+    def repetition_nodes(self) -> int | None:
+        """The nodes the checked candidates were judged on (the same for all of them)."""
+        return next((r.repetition_nodes for r in self.rows if r.repetition_nodes), None)
+
 
 def _candidate_params(params: Any) -> str:
     if not isinstance(params, Mapping):
         return ""
     return ", ".join(f"{k}={_value(v)}" for k, v in params.items() if k != "method")
+
+
+def _repetition_check(item: Mapping[str, Any]) -> tuple[float | None, int | None]:
+    """A candidate's ``repetition_check``: its s_R (µm) and the nodes it was judged on."""
+    check = item.get("repetition_check")
+    if not isinstance(check, Mapping):
+        return None, None
+    nodes = check.get("nodes")
+    counted = nodes if isinstance(nodes, int) and not isinstance(nodes, bool) else None
+    return _number(check.get("s_R")), counted
 
 
 def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
@@ -673,6 +697,7 @@ def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
         fit = item.get("fit") or {}
         cv = (item.get("cv") or {}).get("forward") or {}
         complexity = item.get("complexity")
+        repetition_s_r, repetition_nodes = _repetition_check(item)
         rows.append(
             SelectionRow(
                 label=str(item.get("label", "")),
@@ -687,6 +712,8 @@ def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
                 chosen=chosen is not None and item.get("label") == chosen,
                 points_per_s=_number(item.get("points_per_s")),
                 error=item.get("error") if isinstance(item.get("error"), str) else None,
+                repetition_s_r=repetition_s_r,
+                repetition_nodes=repetition_nodes,
             )
         )
     return SelectionView(

@@ -12,6 +12,8 @@ from fastapi.testclient import TestClient
 
 from app.core.inputs import MAX_DB_INT
 from app.core.pagination import encode_cursor
+from app.numerics.plate import Plate
+from app.numerics.simulate import SimulatedDevice, simulate_plate
 from app.ui import forms
 from app.ui.service import ratio_digits, stability_table, threshold_digits
 from tests.conftest import ADMIN, Keys, make_device, simulated, unique_id, upload
@@ -426,9 +428,55 @@ def test_an_auto_calibration_shows_its_selection_table(
     assert f"{cv['s_R']:.2f} ± {cv['s_R_stderr']:.2f}" in section.group(0)
     tied = sum(1 for c in table["candidates"] if c.get("tied_with_best"))
     assert section.group(0).count("<td>yes</td>") == tied
+    # No tie went to the repetitions here: no column of theirs, no sentence.
+    assert not any(c.get("repetition_check") for c in table["candidates"])
+    assert "held-out repetitions s<sub>R</sub>" not in page
+    assert "selection-repetitions" not in page and 'class="n repetitions"' not in page
     plain = make_device(client, {"preset": "scanner"})
     upload(client, plain, simulated(seed=5))
     assert "selection-table" not in browsers.reader.get(f"/ui/devices/{plain}/calibrations/1").text
+
+
+def test_held_out_repetitions_that_broke_a_tie_are_a_column_of_the_selection_table(
+    browsers: Browsers, client: TestClient
+) -> None:
+    """A film scanner's 9 × 9 plate read five times: several candidates tie on the node
+    cross-validation, and their repetition_check s_R is shown beside the tie."""
+    plate = Plate(9, 9, 10.0, 10.0)
+    film = SimulatedDevice.film_scanner(plate)
+    device = make_device(client, {"method": "auto"}, unit="counts")
+    upload(client, device, simulate_plate(plate, film, repetitions=5, seed=0).measurement)
+    table = api(client, f"/v1/devices/{device}/calibrations/1")["report"]["selection"]
+    checked = {
+        c["label"]: c["repetition_check"] for c in table["candidates"] if c.get("repetition_check")
+    }
+    assert len(checked) >= 2 and all(
+        c["tied_with_best"] for c in table["candidates"] if c["label"] in checked
+    )
+    (nodes,) = {check["nodes"] for check in checked.values()}
+    page = browsers.reader.get(f"/ui/devices/{device}/calibrations/1").text
+    section = re.search(
+        r'<table class="list selection" id="selection-table">.*?</table>', page, re.S
+    )
+    assert section
+    heads = re.findall(r'<th scope="col"[^>]*>(.*?)</th>', section.group(0))
+    tied = heads.index("tied with the best")
+    assert heads[tied + 1] == "held-out repetitions s<sub>R</sub> (µm)"
+    cells = re.findall(
+        r'<th scope="row">([^<]+).*?<td class="n repetitions">([^<]*)</td>', section.group(0), re.S
+    )
+    assert [label.strip() for label, _ in cells] == [c["label"] for c in table["candidates"]]
+    for label, cell in cells:
+        check = checked.get(label.strip())
+        assert cell == (f"{check['s_R']:.3f}" if check else "—"), label
+    sentence = re.search(r'<p id="selection-repetitions">(.*?)</p>\s*<div class="scroll">', page)
+    assert sentence, "no sentence above the table"
+    assert sentence.group(1).startswith(
+        "This plate was read more than once, so its repetitions broke the ties among the "
+        "tied candidates:"
+    )
+    assert f"at the same {nodes} nodes" in sentence.group(1)
+    assert f"a candidate is {table['tie_rule']}." in page  # the rule it refers to
 
 
 # ----------------------------------------------------------------------------- stability digits
