@@ -434,6 +434,9 @@ class _Round:
     and scale per coordinate."""
 
     t: FloatArray  # (n,), 0 where a node could not be predicted
+    #: (n,) the same, against the trend of the other nodes: which of a cluster of
+    #: nodes above the threshold is the cross that made it (see :func:`_sources`)
+    source: FloatArray
     trend: FloatArray  # (rows, cols, 2)
     lambdas: tuple[float, float] | None
     centre: FloatArray  # (2,)
@@ -453,9 +456,7 @@ class _Round:
         """
         d = residual - self.trend[rows, cols]
         if self.lambdas is not None:
-            own = _own_weight(self.trend.shape[:2], self.lambdas, rows, cols)
-            # (1 − A) for its pull on the trend, 1/√(1 − A) as in the round
-            d = d * np.sqrt(np.maximum(1.0 - own, MIN_FREEDOM))
+            d = d * (1.0 - _own_weight(self.trend.shape[:2], self.lambdas, rows, cols))
         d = _shrink(d, leverage)
         return np.sum(((d - self.centre) / self.scale) ** 2, axis=1)
 
@@ -489,8 +490,9 @@ def _scores(
 ) -> _Round:
     """t = Σ_c (d_c / s_c)² per node, d the held-out residual (``e``, (n, 2) µm at the
     nodes (rows, cols) of a plate of ``shape``) less its smooth trend over the plate,
-    over √(1 − A) (A the smoother's weight on the node's own value: the distance from the
-    trend of the others, standardised) and times √(1 − h), s_c the robust scale of d.
+    times √(1 − h), s_c the robust scale of d; and the same for the distance from the
+    trend of the other nodes (over √(1 − A), A the smoother's weight on the node's own
+    value), which tells which node of a cluster is its source (:func:`_sources`).
 
     A held-out residual's variance grows with the node's leverage h, σ²/(1 − h) for
     least squares: a corner predicted from one side only is not misplaced for missing
@@ -501,34 +503,37 @@ def _scores(
     barrel — and must not make the corners look misplaced; a misplaced cross is a spike
     the smoothing does not follow.
     """
-    ok = np.isfinite(e).all(axis=1)
+    ok: BoolArray = np.asarray(np.isfinite(e).all(axis=1))
     trend: FloatArray = np.zeros((*shape, 2))
     lambdas = None
-    d = e
+    apart = e
     if ok.sum() >= 4:
         # Smoothed in mm, as the model-error estimate smooths the same residuals
         # (:func:`_systematic`; one smoothing for both within a fit).
         mm, lambdas = _smoothed(shape, rows[ok], cols[ok], (e / UM_PER_MM)[ok])
         trend = mm * UM_PER_MM
-        # Judged against the trend of the others: y − z = (1 − A)(y − z₋ᵢ), A the
-        # smoother's weight on the node's own value, so (y − z)/√(1 − A) is the
-        # standardised distance from the trend without it. Where the smoothing nearly
-        # interpolates, a cross at a corner (few neighbours) would otherwise pull the
-        # trend onto itself and hide, while its neighbours are listed in its place.
+        # y − z = (1 − A)(y − z₋ᵢ), A the smoother's weight on the node's own value:
+        # (y − z)/√(1 − A) is the standardised distance from the trend of the others.
         own = _own_weight(shape, lambdas, rows, cols)
-        d = (e - trend[rows, cols]) / np.sqrt(np.maximum(1.0 - own, MIN_FREEDOM))
-    d = _shrink(d, leverage)
+        apart = (e - trend[rows, cols]) / np.sqrt(np.maximum(1.0 - own, MIN_FREEDOM))
+    d = _shrink(e - trend[rows, cols], leverage)
+    t, med, s = _standardised(d, ok)
+    source, _, _ = _standardised(_shrink(apart, leverage), ok)
+    return _Round(np.where(ok, t, 0.0), np.where(ok, source, 0.0), trend, lambdas, med, s)
+
+
+def _standardised(d: FloatArray, ok: BoolArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(Σ_c ((d_c − m_c)/s_c)², m, s): m the median, s the robust scale per coordinate —
+    the larger of the MAD's (robust to the misplaced crosses themselves) and the RMS
+    without the largest 2 % (honest about tails heavier than a normal's, which a
+    distortion faster than the plate step gives a clean plate), floored at
+    SCALE_FLOOR_UM (on noise-free data every residual is rounding)."""
     med = np.median(d[ok], axis=0)
     dev = np.abs(d[ok] - med)
-    # The scale: the larger of the MAD's (robust to the misplaced crosses themselves)
-    # and the RMS without the largest 2 % (honest about tails heavier than a normal's,
-    # which a distortion faster than the plate step gives a clean plate); floored at
-    # SCALE_FLOOR_UM: on noise-free data every residual is rounding.
     keep = max(int(dev.shape[0] * 0.98), 3)
     trimmed = np.sqrt(np.mean(np.sort(dev, axis=0)[:keep] ** 2, axis=0))
     s = np.maximum(np.maximum(MAD_SCALE * np.median(dev, axis=0), trimmed), SCALE_FLOOR_UM)
-    t = np.sum(((d - med) / s) ** 2, axis=1)
-    return _Round(np.where(ok, t, 0.0), trend, lambdas, med, s)
+    return np.sum(((d - med) / s) ** 2, axis=1), med, s
 
 
 @dataclass(frozen=True)
@@ -686,6 +691,27 @@ def _leverage(data: NodeData, params: FitParams) -> FloatArray:
 SEPARATION = 2
 
 
+def _sources(hits: IntArray, source: FloatArray, rows: IntArray, cols: IntArray) -> IntArray:
+    """Each of ``hits`` (worst first) replaced by the node within :data:`SEPARATION`
+    steps of it that stands out most from the trend of the others, duplicates dropped.
+
+    A misplaced cross pulls the trend towards itself, the more the fewer neighbours it
+    has: at a corner its neighbours' residuals from the trend can exceed its own, and
+    they would be listed in its place. Whether a node is above the threshold is still
+    judged on its residual from the trend itself, so that a model that does not fit,
+    whose misfit the trend follows less well at the edges, raises no alarm there.
+    """
+    out: list[int] = []
+    for k in hits:
+        near = np.flatnonzero(
+            np.maximum(np.abs(rows - rows[k]), np.abs(cols - cols[k])) <= SEPARATION
+        )
+        j = int(near[np.argmax(source[near])])
+        if j not in out:
+            out.append(j)
+    return np.asarray(out, dtype=np.int64)
+
+
 def _separated(nodes: IntArray, rows: IntArray, cols: IntArray) -> IntArray:
     """Of ``nodes`` (worst first), those more than :data:`SEPARATION` steps from every
     worse one."""
@@ -747,7 +773,7 @@ def find_outliers(
         if n < 4:
             break
         hits = np.flatnonzero(rnd.t > threshold(n))
-        hits = hits[np.argsort(-rnd.t[hits], kind="stable")]
+        hits = _sources(hits[np.argsort(-rnd.t[hits], kind="stable")], rnd.source, rows, cols)
         full_house = out.size >= max_count  # as many as may be listed: count no more
         if hits.size == 0 or full_house:
             if not batched:

@@ -181,6 +181,18 @@ def test_a_cross_at_a_corner_is_listed_not_its_neighbours(seed: int) -> None:
     assert sorted((o["row"], o["col"]) for o in result.report["outliers"]) == truth
 
 
+def test_a_model_that_does_not_fit_raises_no_alarm_at_the_edges() -> None:
+    """Degree 2 on a camera lens (13 × 13, 5 readings): the barrel it leaves is followed
+    less well by the trend at the edges, which is no misplaced cross there."""
+    from tests.acceptance.generator import PlateGeom, brown_conrady_camera, measure
+
+    m = measure(PlateGeom(13, 13, 10.0, 10.0), brown_conrady_camera(), reps=5, seed=11)
+    measurement = Measurement(Plate(13, 13, 10.0, 10.0), np.asarray(m.samples))
+    for degree in (1, 2, 3):
+        result = fit(measurement, FitParams(method="poly", degree=degree))
+        assert result.report["outliers"] == [], degree
+
+
 def test_false_alarm_rate_on_clean_plates_is_below_alpha_in_a_sample() -> None:
     """30 clean plates: no node listed (the plate-level false-alarm rate is ≤ ALPHA = 1 %,
     so 30 clean plates raise one or more alarms with probability ≤ 26 %; bench/ measures
@@ -211,10 +223,12 @@ def _one_a_round(data: NodeData, params: FitParams, max_count: int) -> list[tupl
     found: list[tuple[int, int]] = []
     cv = cross_validate(data, params)
     while len(found) < max_count:
-        t = unc._scores(cv.forward, cv.rows, cv.cols, cv.shape, unc._leverage(data, params)).t
-        k = int(np.argmax(t))
-        if t.size < 4 or t[k] <= threshold(t.size):
+        rnd = unc._scores(cv.forward, cv.rows, cv.cols, cv.shape, unc._leverage(data, params))
+        t = rnd.t
+        if t.size < 4 or t.max() <= threshold(t.size):
             break
+        # the worst node, or the neighbour whose cross made it so
+        k = int(unc._sources(np.array([int(np.argmax(t))]), rnd.source, cv.rows, cv.cols)[0])
         found.append((int(cv.rows[k]), int(cv.cols[k])))
         data = data.without(cv.rows[k : k + 1], cv.cols[k : k + 1])
         cv = cross_validate(data, params)
@@ -272,7 +286,7 @@ def test_nodes_left_out_are_predicted_as_by_a_refit_without_them() -> None:
     ("sim", "batched", "confirmed"),
     [
         (_misplaced(11), True, True),  # three crosses at once, confirmed
-        (_misplaced(30_012, 4, 15.0), True, False),  # a confirmation fails: one a round
+        (_misplaced(30_009, 4, 15.0), True, False),  # a confirmation fails: one a round
         (_misplaced(20_026), True, True),  # a cross at a corner
         (_misplaced(300, 1, 30.0), False, None),  # one cross: strictly the same rounds
     ],
