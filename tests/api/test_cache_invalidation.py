@@ -197,8 +197,7 @@ def test_activation_by_upload_and_by_the_browser_clear_the_cache_too(
     assert forward(client, device).json()["version"] == 2
     web = sign_in(client, ADMIN["Authorization"].removeprefix("Bearer "))
     page = web.get(f"/ui/devices/{device}/calibrations/1")
-    r = web.post(
-        f"/ui/devices/{device}/calibrations/1/activate", data={"csrf_token": csrf_of(page.text)}
-    )
+    form = {"csrf_token": csrf_of(page.text), "reason": "roll back to v1", "confirm": "on"}
+    r = web.post(f"/ui/devices/{device}/calibrations/1/activate", data=form)
     assert r.status_code == 303
     assert forward(client, device).json()["version"] == 1
