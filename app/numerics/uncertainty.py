@@ -23,7 +23,10 @@ device. Per output coordinate c and plate node i,
   plate-wide excess of the held-out residuals over the noise (E e_cv² = σ² +
   Var(prediction) + bias², so mean e_cv² − σ²(1 + mean h)), counted only beyond its own
   standard error; the second catches an error that varies faster than the plate step,
-  which no smoothing keeps.
+  which no smoothing keeps. For a bilinear residual map through every node (combined,
+  k = 1) at most its error between the nodes estimated a posteriori (its difference from
+  the bicubic spline through the same values): held-out nodes judge such a map across a
+  gap of two steps, it is used across one, and the gap overstated its error 2×.
 
 The node values are tabulated on the plate lattice (``UncertaintyMap``) and
 interpolated bilinearly at the plate position of a point — the output of a forward
@@ -69,8 +72,9 @@ from .crossval import CrossValidation, cross_validate, fold_ids, held_out_residu
 from .errors import CalibrationError
 from .lattice import Lattice, NodeData
 from .models import CalibrationModel
+from .models.combined import CombinedModel
 from .models.radial import fit_radial_map
-from .models.residual import grid_smoother, harmonic_fill
+from .models.residual import ResidualTable, between_node_error2, grid_smoother, harmonic_fill
 from .params import FitParams
 from .plate import Measurement
 from .poly import Window, fit_poly
@@ -317,6 +321,11 @@ def uncertainty_of(
         # misfit below the plate-wide significance, or an error that varies faster
         # than the plate step (the smoothing cannot keep it; the plate-wide excess does).
         bias2 = np.maximum(_systematic(cv_res, data, rows, cols), excess[None, :])
+        between = _between_nodes(model, name)
+        if between is not None:
+            # A residual map through every node: held-out nodes judge it across a gap
+            # of two steps, the map is used across one; the gap's error bounds it.
+            bias2 = np.minimum(bias2, between[rows, cols])
         node = np.sqrt(noise[None, :] * h + bias2)
         table = np.full((*data.shape, 2), np.nan)
         table[rows, cols] = node
@@ -335,6 +344,18 @@ def uncertainty_of(
         }
     info["noise_source"] = noise_source
     return Uncertainty(maps[0], maps[1], info)
+
+
+def _between_nodes(model: CalibrationModel, direction: str) -> FloatArray | None:
+    """(rows, cols, 2) squared error between the nodes of a bilinear residual map through
+    every node (combined, k = 1; :func:`.models.residual.between_node_error2`); None for
+    other models."""
+    if not isinstance(model, CombinedModel):
+        return None
+    table = model.forward_table if direction == "forward" else model.inverse_table
+    if not isinstance(table, ResidualTable) or table.step != 1:
+        return None
+    return between_node_error2(table)
 
 
 def _systematic(

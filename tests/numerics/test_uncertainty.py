@@ -28,6 +28,8 @@ CASES = [
     # bench/accuracy_uncertainty.py): the measuring table on a 9 × 11 plate, whose
     # 0.2 µm systematic misfit the cross-validation of 99 nodes cannot always tell from
     # its own sampling noise (RMS ratios 0.74–1.92 over three seeds).
+    # what auto picks on it: a bilinear residual map through every node
+    ("scanner", Plate(13, 20, 10.0, 10.0), 5, {"method": "combined", "degree": 3}),
     ("lens", camera_plate(9, 13), 5, {"method": "radial"}),
     ("lens", camera_plate(9, 13), 1, {"method": "radial"}),
     ("lens", camera_plate(13, 19), 3, {"method": "combined", "residual_interpolant": "spline"}),
@@ -341,3 +343,34 @@ def test_a_rejected_cross_leaves_the_fit_of_the_plate_without_it() -> None:
     assert len(result.report["outliers"]) == 3
     for key in ("heldout", "forward", "inverse", "uncertainty"):
         assert result.report[key] == holes.report[key], key
+
+
+def test_the_error_between_nodes_of_a_bilinear_map_is_estimated() -> None:
+    """A field the lattice resolves (waves 6 and 7 steps long), through a bilinear table
+    at every node: the a-posteriori estimate (bicubic − bilinear) against the true
+    mean squared interpolation error over the plate, sampled densely."""
+    from app.numerics.lattice import Lattice
+    from app.numerics.models.residual import ResidualTable, between_node_error2
+
+    rows, cols = 13, 15
+    lattice = Lattice(rows, cols, 1.0, 1.0, 0.0, 0.0)
+
+    def field(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.stack(
+            [
+                np.sin(2 * np.pi * x / 6) * np.cos(2 * np.pi * y / 7),
+                np.cos(2 * np.pi * (x + y) / 9),
+            ],
+            axis=-1,
+        )
+
+    j, i = np.meshgrid(np.arange(cols, dtype=float), np.arange(rows, dtype=float))
+    idx_x, idx_y = np.arange(cols, dtype=float), np.arange(rows, dtype=float)
+    table = ResidualTable(1, idx_x, idx_y, field(j, i), np.zeros((rows, cols), bool))
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([0, 0], [cols - 1, rows - 1], (40_000, 2))
+    approx = np.zeros_like(pts)
+    table.add_to(lattice, pts, approx)
+    true = np.mean((approx - field(pts[:, 0], pts[:, 1])) ** 2, axis=0)
+    estimate = between_node_error2(table).reshape(-1, 2).mean(axis=0)
+    np.testing.assert_allclose(estimate, true, rtol=0.25)

@@ -502,3 +502,43 @@ def _bicubic(values: FloatArray) -> FloatArray:
         c = np.einsum("bt,ijts,as->ijba", vinv, F, vinv)
         coef[..., 16 * o : 16 * (o + 1)] = c.reshape(rows - 1, cols - 1, 16)
     return coef
+
+
+def between_node_error2(table: ResidualTable) -> FloatArray:
+    """(rows, cols, 2) mean squared error between the nodes of a bilinear table through
+    every node (step 1), estimated a posteriori as the mean square over each cell of its
+    difference from the bicubic spline through the same node values — exact to leading
+    order for a field the lattice resolves (the bicubic's own error is of higher order);
+    each node gets the mean of its cells. (Held-out nodes judge such a map across a gap
+    of two steps, where it is used across one.)"""
+    diff = _bicubic(table.values) - PatchTable.of_bilinear(table).coef  # (ny-1, nx-1, 32)
+    gram = _cell_gram()
+    cells = np.stack(
+        [
+            np.einsum(
+                "ijk,kl,ijl->ij",
+                diff[..., 16 * o : 16 * o + 16],
+                gram,
+                diff[..., 16 * o : 16 * o + 16],
+            )
+            for o in range(2)
+        ],
+        axis=-1,
+    )
+    rows, cols = table.values.shape[:2]
+    total = np.zeros((rows, cols, 2))
+    count = np.zeros((rows, cols, 1))
+    for di in (0, 1):
+        for dj in (0, 1):
+            total[di : di + rows - 1, dj : dj + cols - 1] += cells
+            count[di : di + rows - 1, dj : dj + cols - 1] += 1
+    return total / count
+
+
+@lru_cache(maxsize=1)
+def _cell_gram() -> FloatArray:
+    """(16, 16) ∫∫ over [0, 1]² of s^(a+a′) t^(b+b′), indexed a + 4b as the patches."""
+    p = np.arange(4.0)
+    a, b = np.meshgrid(p, p, indexing="xy")  # a[b, a] = a: index a + 4 b when raveled
+    a, b = a.ravel(), b.ravel()
+    return np.asarray(1.0 / ((a[:, None] + a[None, :] + 1.0) * (b[:, None] + b[None, :] + 1.0)))
