@@ -380,6 +380,12 @@ def patch_add(counter, n_blk, pts, lat, idx_x, idx_y, k, coef, out):  # pragma: 
 
 
 @njit(inline="always", cache=True)
+def _in_cell(s, t):  # pragma: no cover - compiled
+    """Local coordinates inside their cell (outside it, an edge cell extrapolates)."""
+    return (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
+
+
+@njit(inline="always", cache=True)
 def _settled(sx, sy, inside, q, ftol):  # pragma: no cover - compiled
     """A fixed-point step (sx, sy) leaves an error within ``ftol``: by the Banach bound
     |s|·L/(1 − L) (Euclidean, as L bounds the Jacobian's Frobenius norm; q = L/(1 − L))
@@ -461,7 +467,7 @@ def patch_fixed_point(
             jc = -ys_ * sx
             jd = 1.0 - yt_ * sy
             det = ja * jd - jb * jc
-            inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
+            inside = _in_cell(s, t)
             w = 1.0 / det if inside & (det > 0.25) else 0.0  # a select, not a branch
             x = bx + (jd * vx - jb * vy) * w
             y = by + (ja * vy - jc * vx) * w
@@ -484,7 +490,7 @@ def patch_fixed_point(
             dx, dy = _patch_eval(coef[cy, cx], s, t)
             xs[i] = bx + dx
             ys[i] = by + dy
-            inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
+            inside = _in_cell(s, t)
             done[i] = _settled(bx + dx - x, by + dy - y, inside, q, ftol)
         # The rest, point by point.
         for i in range(m):
@@ -497,7 +503,7 @@ def patch_fixed_point(
             for _ in range(maxit - 1):
                 cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, x, y)
                 dx, dy = _patch_eval(coef[cy, cx], s, t)
-                inside = (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
+                inside = _in_cell(s, t)
                 settled = _settled(bx + dx - x, by + dy - y, inside, q, ftol)
                 x = bx + dx
                 y = by + dy

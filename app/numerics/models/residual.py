@@ -252,19 +252,29 @@ class PatchTable:
         )
 
 
+def _bound_terms(
+    patches: PatchTable, lattice: Lattice
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """|c_αβ| per cell and output (…, output, β, α), the powers α and β broadcast to it,
+    and the cells' widths in x and y (mm, broadcast to (cell row, cell col, output))."""
+    c = np.abs(patches.coef.reshape(*patches.coef.shape[:2], 2, 4, 4))
+    p = np.arange(4.0)
+    alpha, beta = p[None, None, None, None, :], p[None, None, None, :, None]
+    width_x = np.diff(patches.idx_x)[None, :, None] * lattice.step_x
+    width_y = np.diff(patches.idx_y)[:, None, None] * lattice.step_y
+    return c, alpha, beta, width_x, width_y
+
+
 def contraction_bound(patches: PatchTable, lattice: Lattice) -> float:
     """An upper bound of ‖T′‖ (the Jacobian's Frobenius norm, mm/mm) of a patch table
     over its cells: per cell and output, |∂/∂s| ≤ Σ α|c_αβ| and |∂/∂t| ≤ Σ β|c_αβ| on
     [0, 1]², scaled by the cell's width. The forward fixed point is a contraction
     with this rate, which bounds its error by its last step (see
     ``pointkernels.patch_fixed_point``)."""
-    c = patches.coef.reshape(*patches.coef.shape[:2], 2, 4, 4)  # (…, output, β, α)
-    power = np.arange(4.0)
-    d_s = np.abs(c * power[None, None, None, None, :]).sum(axis=(3, 4))
-    d_t = np.abs(c * power[None, None, None, :, None]).sum(axis=(3, 4))
-    width_x = np.diff(patches.idx_x)[None, :, None] * lattice.step_x
-    width_y = np.diff(patches.idx_y)[:, None, None] * lattice.step_y
-    norm = np.sqrt(((d_s / width_x) ** 2 + (d_t / width_y) ** 2).sum(axis=2))
+    c, a, b, wx, wy = _bound_terms(patches, lattice)
+    d_s = (c * a).sum(axis=(3, 4)) / wx
+    d_t = (c * b).sum(axis=(3, 4)) / wy
+    norm = np.sqrt((d_s**2 + d_t**2).sum(axis=2))
     return float(norm.max()) if norm.size else 0.0
 
 
@@ -273,14 +283,10 @@ def curvature_bound(patches: PatchTable, lattice: Lattice) -> float:
     table over its cells: |∂²/∂s²| ≤ Σ α(α−1)|c_αβ|, |∂²/∂s∂t| ≤ Σ αβ|c_αβ|,
     |∂²/∂t²| ≤ Σ β(β−1)|c_αβ| on [0, 1]², scaled by the cell's widths. With it a Newton
     step's error has an a-priori bound (see ``pointkernels.patch_fixed_point``)."""
-    c = patches.coef.reshape(*patches.coef.shape[:2], 2, 4, 4)  # (…, output, β, α)
-    p = np.arange(4.0)
-    a, b = p[None, None, None, None, :], p[None, None, None, :, None]
-    wx = np.diff(patches.idx_x)[None, :, None] * lattice.step_x
-    wy = np.diff(patches.idx_y)[:, None, None] * lattice.step_y
-    ss = np.abs(c * a * (a - 1)).sum(axis=(3, 4)) / wx**2
-    st = np.abs(c * a * b).sum(axis=(3, 4)) / (wx * wy)
-    tt = np.abs(c * b * (b - 1)).sum(axis=(3, 4)) / wy**2
+    c, a, b, wx, wy = _bound_terms(patches, lattice)
+    ss = (c * a * (a - 1)).sum(axis=(3, 4)) / wx**2
+    st = (c * a * b).sum(axis=(3, 4)) / (wx * wy)
+    tt = (c * b * (b - 1)).sum(axis=(3, 4)) / wy**2
     norm = np.sqrt((ss**2 + 2 * st**2 + tt**2).sum(axis=2))
     return float(norm.max()) if norm.size else 0.0
 
