@@ -9,10 +9,15 @@ difference of the per-node squared errors, whose mean must exceed its standard
 error for the best to count as better. On a plate read at least three times, tied
 candidates are then judged against held-out repetitions at full density
 (:func:`.crossval.repetition_errors`), which node folds cannot do for a residual
-map; among those within that check's standard error of its best — or among all
-tied candidates on a plate read once — the simplest wins (:func:`complexity`: the
-number of fitted parameters, then the order listed), so the choice is
-deterministic and never rewards a flexible model for noise.
+map — and so, with them, each tied candidate's alternatives that differ from it
+only in the residual map (spline or bilinear, its step and values): a node fold
+judges a residual map by how it fills a gap two steps wide, not by how it
+interpolates at the density it will be used at, and structure a few steps long
+makes every map fill that gap equally badly. Among those within that check's
+standard error of its best — or among all tied candidates on a plate read once —
+the simplest wins (:func:`complexity`: the number of fitted parameters, then the
+order listed), so the choice is deterministic and never rewards a flexible model
+for noise.
 """
 
 from __future__ import annotations
@@ -60,9 +65,10 @@ TIE_RULE = (
     "tied with the best when the mean paired difference of squared held-out errors "
     "is within its standard error; among tied candidates, on a plate read at least "
     "three times, the lowest error against held-out repetitions (fitted at full "
-    "density on the others, the 8 tied candidates of lowest held-out error, the 2 % "
-    "of nodes where they disagree most left out; candidates within its standard "
-    "error of it are tied again), and the simplest of those wins"
+    "density on the others, the 8 tied candidates of lowest held-out error and "
+    "their alternatives differing only in the residual map, the 2 % of nodes where "
+    "they disagree most left out; candidates within its standard error of it are "
+    "tied again), and the simplest of those wins"
 )
 
 
@@ -241,12 +247,15 @@ def _tie_break(
         return lambda tied: _simplest(rows, tied)
 
     def by_repetitions(tied: list[int]) -> int:
-        if len(tied) < 2:
-            return tied[0]
-        # Bounded cost: the tied candidates with the lowest held-out node error.
+        # Bounded cost: the tied candidates with the lowest held-out node error, and
+        # their residual-map alternatives.
         checked = sorted(tied, key=lambda i: (rows[i]["cv"]["forward"]["s_R"], i))
+        checked = checked[:MAX_REPETITION_CHECKS]
+        alternatives = _map_alternatives(checked, rows)
+        if len(checked) + len(alternatives) < 2:
+            return tied[0]
         errors: dict[int, FloatArray] = {}
-        for i in checked[:MAX_REPETITION_CHECKS]:
+        for i in checked + list(alternatives):
             try:
                 errors[i] = repetition_errors(measurement, resolved[i])
             except CalibrationError:
@@ -259,11 +268,36 @@ def _tie_break(
             return _simplest(rows, tied)
         sq = {i: e[common] for i, e in errors.items()}
         for i, e in sq.items():
-            rows[i]["repetition_check"] = {"s_R": math.sqrt(float(np.mean(e))), "nodes": e.size}
+            check: dict[str, Any] = {"s_R": math.sqrt(float(np.mean(e))), "nodes": e.size}
+            if i in alternatives:  # checked as another residual map of a tied candidate
+                check["map_alternative_of"] = rows[alternatives[i]]["label"]
+            rows[i]["repetition_check"] = check
         lowest = min(sq, key=lambda i: (float(np.mean(sq[i])), i))
         return _simplest(rows, [i for i in sq if _within_se(sq[i] - sq[lowest])])
 
     return by_repetitions
+
+
+#: The parameters of a residual map, told apart by held-out repetitions only.
+MAP_KEYS = ("residual_interpolant", "residual_step", "residual_values")
+
+
+def _map_alternatives(checked: list[int], rows: list[dict[str, Any]]) -> dict[int, int]:
+    """Every other fitted candidate that differs from one of ``checked`` only in its
+    residual map (the same base model with another interpolant), mapped to that one."""
+
+    def base(i: int) -> tuple[Any, ...] | None:
+        params = rows[i]["params"]
+        if params["method"] != "combined":
+            return None
+        return tuple(sorted((k, v) for k, v in params.items() if k not in MAP_KEYS))
+
+    of_base = {base(i): i for i in reversed(checked) if base(i) is not None}
+    return {
+        i: of_base[base(i)]
+        for i, row in enumerate(rows)
+        if i not in checked and row.get("cv") is not None and _finite_cv(row) and base(i) in of_base
+    }
 
 
 def _disputed(errors: dict[int, FloatArray], common: BoolArray) -> BoolArray:

@@ -645,6 +645,8 @@ class SelectionRow:
     #: than once was checked on; None for the others.
     repetition_s_r: float | None = None
     repetition_nodes: int | None = None
+    #: Checked as another residual map of this tied candidate (not tied itself).
+    map_alternative_of: str | None = None
 
 
 @dataclass(frozen=True)
@@ -672,14 +674,16 @@ def _candidate_params(params: Any) -> str:
     return ", ".join(f"{k}={_value(v)}" for k, v in params.items() if k != "method")
 
 
-def _repetition_check(item: Mapping[str, Any]) -> tuple[float | None, int | None]:
-    """A candidate's ``repetition_check``: its s_R (µm) and the nodes it was judged on."""
+def _repetition_check(item: Mapping[str, Any]) -> tuple[float | None, int | None, str | None]:
+    """A candidate's ``repetition_check``: its s_R (µm), the nodes it was judged on and
+    the tied candidate it was checked as a residual-map alternative of."""
     check = item.get("repetition_check")
     if not isinstance(check, Mapping):
-        return None, None
+        return None, None, None
     nodes = check.get("nodes")
     counted = nodes if isinstance(nodes, int) and not isinstance(nodes, bool) else None
-    return _number(check.get("s_R")), counted
+    of = check.get("map_alternative_of")
+    return _number(check.get("s_R")), counted, of if isinstance(of, str) else None
 
 
 def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
@@ -697,7 +701,7 @@ def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
         fit = item.get("fit") or {}
         cv = (item.get("cv") or {}).get("forward") or {}
         complexity = item.get("complexity")
-        repetition_s_r, repetition_nodes = _repetition_check(item)
+        repetition_s_r, repetition_nodes, alternative_of = _repetition_check(item)
         rows.append(
             SelectionRow(
                 label=str(item.get("label", "")),
@@ -714,6 +718,7 @@ def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
                 error=item.get("error") if isinstance(item.get("error"), str) else None,
                 repetition_s_r=repetition_s_r,
                 repetition_nodes=repetition_nodes,
+                map_alternative_of=alternative_of,
             )
         )
     return SelectionView(

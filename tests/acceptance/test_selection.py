@@ -31,15 +31,29 @@ def _setup(admin: Api, dev_id: str, m: Any) -> str:
 
 
 def _tied_and_chosen(table: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The candidates the repetitions judged (the tied ones and their residual-map
+    alternatives; the tied ones alone on a plate read once) and the chosen one."""
     ok = [c for c in table["candidates"] if not c.get("error")]
     chosen = next(c for c in ok if c["label"] == table["best"]["label"])
-    return [c for c in ok if c["tied_with_best"]], chosen
+    tied = [c for c in ok if c["tied_with_best"]]
+    labels = {c["label"] for c in tied}
+    for c in ok:
+        of = c.get("repetition_check", {}).get("map_alternative_of")
+        if of is not None:
+            assert of in labels and not c["tied_with_best"], c
+            assert {k: v for k, v in c["params"].items() if not k.startswith("residual_")} == {
+                k: v
+                for k, v in next(t for t in tied if t["label"] == of)["params"].items()
+                if not k.startswith("residual_")
+            }
+            tied.append(c)
+    return tied, chosen
 
 
 def _broken_tie(tied: list[dict[str, Any]], chosen: dict[str, Any]) -> None:
     """A repeated plate breaks ties by held-out repetitions: the chosen is no worse
-    there than the best of the tied by more than its standard error (≤ 10 % here),
-    and no simpler tied candidate is better there."""
+    there than the best of those judged by more than its standard error (≤ 10 % here),
+    and no simpler one is better there."""
     if len(tied) == 1:
         assert tied == [chosen]
         return

@@ -101,14 +101,16 @@ def test_table_reports_every_figure_and_the_best(bump_device) -> None:
             assert set(row[side]) >= {"s_x", "s_y", "s_R", "R_max", "R_max_at", "mean_R", "sigma_R"}
         assert row["points_per_s"] > 1e5
     best = next(r for r in table["candidates"] if r["label"] == table["best"]["label"])
-    assert best["tied_with_best"] and best["error"] is None
+    assert best["error"] is None
+    assert best["tied_with_best"] or "map_alternative_of" in best["repetition_check"]
     # among the candidates tied with the lowest cross-validated s_R, the repetitions
     # decide: none of them is clearly better against held-out readings than the chosen,
     # and none simpler is as good
     tied = [r for r in table["candidates"] if r["error"] is None and r["tied_with_best"]]
-    assert all("repetition_check" in r for r in tied) or len(tied) == 1
-    if len(tied) > 1:
-        lowest = min(r["repetition_check"]["s_R"] for r in tied)
+    checked = [r for r in table["candidates"] if "repetition_check" in r]
+    assert all("repetition_check" in r for r in tied) or len(checked) < 2
+    if len(checked) > 1:
+        lowest = min(r["repetition_check"]["s_R"] for r in checked)
         assert best["repetition_check"]["s_R"] <= 1.1 * lowest
 
 
@@ -193,7 +195,9 @@ def test_repetition_errors_equal_an_independent_computation() -> None:
 def test_on_a_repeated_plate_the_repetitions_break_ties() -> None:
     """Film scanner 9 × 9, ripples 2.5 steps long, read 5 times: held-out nodes cannot
     tell a lens model from a residual map that follows the ripples (tied), held-out
-    repetitions can; read once, the simplest tied candidate wins."""
+    repetitions can — and they also judge each tied residual map's alternative (here
+    the spline beside the bilinear table, which node folds rank worse, 2.58 against
+    2.47 µm, as both fill a two-step gap); read once, the simplest tied candidate wins."""
     plate = Plate(9, 9, 20.0, 20.0)
     device = SimulatedDevice.film_scanner(plate)
     xy = points_on_plate(plate, 20_000, seed=2)
@@ -207,9 +211,25 @@ def test_on_a_repeated_plate_the_repetitions_break_ties() -> None:
         assert len(tied) > 1
         assert all(("repetition_check" in r) == (reps > 1) for r in tied)
         err = np.hypot(*(result.model.forward(uv).points - xy).T) * 1e3
-        errors[reps] = (result.params.method, float(np.sqrt(np.mean(err**2))))
-    assert errors[5][0] == "combined" and errors[5][1] < 1.5  # measured 1.06 µm
-    assert errors[1][0] == "radial" and errors[1][1] > 2.0  # the simplest: 2.4 µm
+        errors[reps] = (result.params, float(np.sqrt(np.mean(err**2))))
+        if reps == 1:
+            continue
+        tied_labels = {r["label"] for r in tied}
+        alternatives = {
+            r["label"]: r["repetition_check"]["map_alternative_of"]
+            for r in rows
+            if "map_alternative_of" in r.get("repetition_check", {})
+        }
+        assert alternatives == {
+            "combined degree 3 + spline": "combined degree 3 (k=1, lsq)",
+            "combined radial 3+t + spline": "combined radial 3+t (k=1, lsq)",
+        }
+        assert set(alternatives.values()) <= tied_labels
+        assert not tied_labels & set(alternatives)
+    chosen, err5 = errors[5]
+    assert (chosen.method, chosen.residual_interpolant) == ("combined", "spline")
+    assert err5 < 0.9  # measured 0.82 µm (1.06 with the tied bilinear table)
+    assert errors[1][0].method == "radial" and errors[1][1] > 2.0  # the simplest: 2.4 µm
 
 
 def test_two_readings_do_not_break_ties() -> None:

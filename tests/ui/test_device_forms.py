@@ -410,7 +410,7 @@ def test_an_auto_calibration_shows_its_selection_table(
     browsers: Browsers, client: TestClient
 ) -> None:
     device = make_device(client, {"method": "auto"})
-    upload(client, device, simulated(seed=5))
+    upload(client, device, simulated(repetitions=2, seed=5))
     cal = api(client, f"/v1/devices/{device}/calibrations/1")
     table = cal["report"]["selection"]
     page = browsers.reader.get(f"/ui/devices/{device}/calibrations/1").text
@@ -428,7 +428,7 @@ def test_an_auto_calibration_shows_its_selection_table(
     assert f"{cv['s_R']:.2f} ± {cv['s_R_stderr']:.2f}" in section.group(0)
     tied = sum(1 for c in table["candidates"] if c.get("tied_with_best"))
     assert section.group(0).count("<td>yes</td>") == tied
-    # No tie went to the repetitions here: no column of theirs, no sentence.
+    # Read twice, the repetitions break no tie: no column of theirs, no sentence.
     assert not any(c.get("repetition_check") for c in table["candidates"])
     assert "held-out repetitions s<sub>R</sub>" not in page
     assert "selection-repetitions" not in page and 'class="n repetitions"' not in page
@@ -450,9 +450,10 @@ def test_held_out_repetitions_that_broke_a_tie_are_a_column_of_the_selection_tab
     checked = {
         c["label"]: c["repetition_check"] for c in table["candidates"] if c.get("repetition_check")
     }
-    assert len(checked) >= 2 and all(
-        c["tied_with_best"] for c in table["candidates"] if c["label"] in checked
-    )
+    tied = {c["label"] for c in table["candidates"] if c["tied_with_best"]}
+    alternatives = {k: v["map_alternative_of"] for k, v in checked.items() if k not in tied}
+    assert len(checked) >= 2 and alternatives, checked
+    assert all(of in tied for of in alternatives.values()), alternatives
     (nodes,) = {check["nodes"] for check in checked.values()}
     page = browsers.reader.get(f"/ui/devices/{device}/calibrations/1").text
     section = re.search(
@@ -469,11 +470,16 @@ def test_held_out_repetitions_that_broke_a_tie_are_a_column_of_the_selection_tab
     for label, cell in cells:
         check = checked.get(label.strip())
         assert cell == (f"{check['s_R']:.3f}" if check else "—"), label
+    for label, of in alternatives.items():
+        row = re.search(rf'<th scope="row">{re.escape(label)}.*?</tr>', section.group(0), re.S)
+        assert row and f"<td>no (another residual map of {of}, checked with it)</td>" in row.group(
+            0
+        )
     sentence = re.search(r'<p id="selection-repetitions">(.*?)</p>\s*<div class="scroll">', page)
     assert sentence, "no sentence above the table"
     assert sentence.group(1).startswith(
         "This plate was read more than once, so its repetitions broke the ties among the "
-        "tied candidates:"
+        "tied candidates and their alternatives with another residual map"
     )
     assert f"at the same {nodes} nodes" in sentence.group(1)
     assert f"a candidate is {table['tie_rule']}." in page  # the rule it refers to
