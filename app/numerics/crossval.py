@@ -31,6 +31,7 @@ from .errors import CalibrationError
 from .lattice import NodeData
 from .methods import fit_model
 from .models import CalibrationModel
+from .models.base import BoolArray
 from .models.radial import fit_radial_map
 from .params import FitParams
 from .plate import Measurement
@@ -188,6 +189,9 @@ def _refit(data: NodeData, params: FitParams) -> CrossValidation:
     return CrossValidation(fwd, inv, rows, cols, "refit", data.shape)
 
 
+#: Readings a plate needs before whole repetitions are held out: with two, each fold
+#: would fit on one reading, whose noise a spline's smoothing cannot know.
+MIN_REPETITIONS = 3
 #: A plate read more often is cut into this many groups of repetitions (each a refit
 #: of every candidate checked: auto on 3,773 nodes read 10 times takes 5.1 s, 5.5 with 10).
 MAX_REPETITION_FOLDS = 5
@@ -197,6 +201,47 @@ def repetition_groups(repetitions: int) -> list[list[int]]:
     """The repetitions held out together: one each, or every k-th of k groups."""
     k = min(repetitions, MAX_REPETITION_FOLDS)
     return [list(range(g, repetitions, k)) for g in range(k)]
+
+
+@dataclass(frozen=True)
+class HeldOutReadings:
+    """One group of repetitions held out: the residuals at every node of the candidate
+    fitted on the means of the other readings, against the held-out readings' mean —
+    forward in mm, inverse in device units, NaN where a node has no held-out reading —
+    and how many held-out readings each node has."""
+
+    forward: FloatArray  # (rows, cols, 2)
+    inverse: FloatArray  # (rows, cols, 2)
+    readings: NDArray[np.int64]  # (rows, cols)
+
+
+def held_out_readings(
+    measurement: Measurement, params: FitParams, keep: BoolArray | None = None
+) -> list[HeldOutReadings]:
+    """Each group of :func:`repetition_groups` held out once; ``keep`` (rows, cols): the
+    nodes the fits may use (default: every node measured; a calibration's misplaced
+    crosses are left out)."""
+    X = NodeData.of_measurement(measurement, params.weights).lattice.nodes()
+    out = []
+    for group in repetition_groups(measurement.repetitions):
+        train = Measurement(measurement.plate, np.delete(measurement.samples, group, axis=0))
+        data = NodeData.of_measurement(train, params.weights)
+        if keep is not None:
+            r, c = np.nonzero(data.valid & ~keep)
+            if r.size:
+                data = data.without(r, c)
+        model = fit_model(data, params)
+        readings = measurement.samples[group]
+        seen = np.asarray(np.isfinite(readings).all(axis=-1))
+        n_seen = seen.sum(axis=0)
+        ok: NDArray[np.bool_] = n_seen > 0
+        held = np.where(seen[..., None], readings, 0.0).sum(axis=0)[ok] / n_seen[ok][:, None]
+        fwd = np.full((*ok.shape, 2), np.nan)
+        inv = np.full((*ok.shape, 2), np.nan)
+        fwd[ok] = X[ok] - model.forward(held).points
+        inv[ok] = held - model.inverse(X[ok]).points
+        out.append(HeldOutReadings(fwd, inv, n_seen))
+    return out
 
 
 def repetition_errors(measurement: Measurement, params: FitParams) -> FloatArray:
@@ -209,29 +254,24 @@ def repetition_errors(measurement: Measurement, params: FitParams) -> FloatArray
     a gap two steps wide around the held-out node instead, where an interpolating
     candidate is judged at half the density it will be used at.
     """
-    X = NodeData.of_measurement(measurement, params.weights).lattice.nodes()
-    total = np.zeros(X.shape[:2])
-    count = np.zeros(X.shape[:2])
-    for group in repetition_groups(measurement.repetitions):
-        train = Measurement(measurement.plate, np.delete(measurement.samples, group, axis=0))
-        model = fit_model(NodeData.of_measurement(train, params.weights), params)
-        readings = measurement.samples[group]
-        seen = np.asarray(np.isfinite(readings).all(axis=-1))
-        n_seen = seen.sum(axis=0)
-        ok: NDArray[np.bool_] = n_seen > 0
-        held = np.where(seen[..., None], readings, 0.0).sum(axis=0)[ok] / n_seen[ok][:, None]
-        err = (X[ok] - model.forward(held).points) * UM_PER_MM
-        total[ok] += np.sum(err**2, axis=1)
+    total = np.zeros(measurement.plate.shape)
+    count = np.zeros(measurement.plate.shape)
+    for group in held_out_readings(measurement, params):
+        sq = np.sum((group.forward * UM_PER_MM) ** 2, axis=-1)
+        ok = np.isfinite(sq)
+        total[ok] += sq[ok]
         count[ok] += 1
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(count > 0, total / count, np.nan)
 
 
 __all__ = [
+    "MIN_REPETITIONS",
     "CalibrationError",
     "CrossValidation",
     "cross_validate",
     "fold_ids",
+    "held_out_readings",
     "held_out_residuals",
     "repetition_errors",
     "scheme",

@@ -32,7 +32,9 @@ from .stability import linnik_test
 from .uncertainty import (
     ALPHA,
     Outlier,
+    bilinear_through_every_node,
     find_outliers,
+    held_out_reading_error2,
     reading_noise,
     reference_params,
     smoothing_scope,
@@ -176,7 +178,10 @@ def _fit(
     fit_time = time.perf_counter() - t0
     if isinstance(cv, CrossValidation):
         noise, source = reading_noise(measurement, data, _own_residuals(model, data))
-        model = model.with_uncertainty(uncertainty_of(model, data, params, cv, noise, source))
+        held = None
+        if params.method in ("combined", "interp") and not bilinear_through_every_node(model):
+            held = held_out_reading_error2(measurement, data, params, noise)
+        model = model.with_uncertainty(uncertainty_of(model, data, params, cv, noise, source, held))
 
     report: dict[str, Any] = {
         "plate": measurement.plate.to_dict(),

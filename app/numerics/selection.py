@@ -31,7 +31,13 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .bases import n_terms
-from .crossval import CrossValidation, cross_validate, repetition_errors, scheme
+from .crossval import (
+    MIN_REPETITIONS,
+    CrossValidation,
+    cross_validate,
+    repetition_errors,
+    scheme,
+)
 from .errors import CalibrationError, ParameterError
 from .lattice import NodeData
 from .methods import fit_model
@@ -54,9 +60,6 @@ CANDIDATE_KEYS = (
     "combined_base",
     "residual_interpolant",
 )
-#: Repetitions needed before they break ties: with two, each fold would fit on one
-#: reading, whose noise the spline's smoothing cannot know (the calibration's can).
-MIN_REPETITIONS = 3
 #: At most this many tied candidates are checked against held-out repetitions.
 MAX_REPETITION_CHECKS = 8
 #: Share of the nodes left out of that check where the candidates disagree most.

@@ -26,7 +26,11 @@ device. Per output coordinate c and plate node i,
   which no smoothing keeps. For a bilinear residual map through every node (combined,
   k = 1) at most its error between the nodes estimated a posteriori (its difference from
   the bicubic spline through the same values): held-out nodes judge such a map across a
-  gap of two steps, it is used across one, and the gap overstated its error 2×.
+  gap of two steps, it is used across one, and the gap overstated its error 2×. For any
+  other residual map (a spline, a coarser table, interpolation) on a plate read at least
+  three times, at most what held-out readings show at full density
+  (:func:`held_out_reading_error2`, less the noise term): a spline on a film scanner read
+  five times was over-stated 3× by the gap.
 
 The node values are tabulated on the plate lattice (``UncertaintyMap``) and
 interpolated bilinearly at the plate position of a point — the output of a forward
@@ -68,7 +72,14 @@ from numpy.typing import NDArray
 
 from . import kernel_calls
 from .bases import vander2d
-from .crossval import CrossValidation, cross_validate, fold_ids, held_out_residuals
+from .crossval import (
+    MIN_REPETITIONS,
+    CrossValidation,
+    cross_validate,
+    fold_ids,
+    held_out_readings,
+    held_out_residuals,
+)
 from .errors import CalibrationError
 from .lattice import Lattice, NodeData
 from .models import CalibrationModel
@@ -264,8 +275,41 @@ def _mean_leverage(fit_res: FloatArray, cv_res: FloatArray) -> FloatArray:
     return np.clip(h, 0.0, 1.0)
 
 
+def _spline_leverages(
+    model: CalibrationModel, data: NodeData, params: FitParams
+) -> tuple[FloatArray, FloatArray]:
+    """(n, 2) variance factors of a base map plus a smoothing-spline residual map,
+    forward and inverse: the base's leverage plus the spline's diag(S Sᵀ) at its λ (an
+    upper bound: the two share the bilinear part). A smoother keeps less of the noise
+    than its leverage says (S Sᵀ ≤ S), and the mean leverage a cross-validation implies
+    counts the error across its folds' gaps too."""
+    assert isinstance(model, CombinedModel)
+    U, X, w, rows, cols = data.flat()
+    smoother = grid_smoother(*data.shape)
+    out = []
+    for inputs, outputs, table, what in (
+        (U, X, model.forward_table, "combined forward radial"),
+        (X, U, model.inverse_table, "combined inverse radial"),
+    ):
+        if params.combined_base == "radial":
+            h = _radial_leverage(inputs, outputs, w, params, what)
+        else:
+            h = _poly_leverage(inputs, w, params.degree)
+        smoothing = getattr(table, "smoothing", None) or {}
+        for c, name in enumerate(("x", "y")):
+            lam = smoothing.get(name, {}).get("lambda")
+            if lam is not None:
+                h[:, c] += smoother.variance_factor(float(lam))[rows, cols]
+        out.append(np.clip(h, 0.0, 1.0))
+    return out[0], out[1]
+
+
 def _leverages(
-    data: NodeData, params: FitParams, fit_res: tuple[FloatArray, FloatArray], cv: CrossValidation
+    model: CalibrationModel,
+    data: NodeData,
+    params: FitParams,
+    fit_res: tuple[FloatArray, FloatArray],
+    cv: CrossValidation,
 ) -> tuple[FloatArray, FloatArray]:
     """(n, 2) leverage of each valid node, forward and inverse."""
     U, X, w, _, _ = data.flat()
@@ -277,6 +321,8 @@ def _leverages(
                 _radial_leverage(U, X, w, params, "radial forward"),
                 _radial_leverage(X, U, w, params, "radial inverse"),
             )
+        if params.method == "combined" and params.residual_interpolant == "spline":
+            return _spline_leverages(model, data, params)
     except CalibrationError:
         pass
     n = U.shape[0]
@@ -288,6 +334,53 @@ def _leverages(
 # --------------------------------------------------------------------------- maps
 
 
+def device_scale(data: NodeData) -> FloatArray:
+    """(2, 2) Jacobian of the affine fit from device units to plate mm: a device-unit
+    variance σ_u² is (J²) σ_u² in plate mm²."""
+    U, X, w, _, _ = data.flat()
+    return np.asarray(fit_poly(U, X, w, 1, "legendre", what="device scale").poly.jacobian(U[:1])[0])
+
+
+def held_out_reading_error2(
+    measurement: Measurement, data: NodeData, params: FitParams, noise_u: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """(n, 2) squared error at each valid node of ``data``, forward (mm²) and inverse
+    (device units²), as held-out repetitions show it: the method fitted at full density
+    on all but a group of readings, judged against the held-out ones. E r² = e² +
+    Var(held-out mean): the mean over the groups less the held-out readings' noise
+    (``noise_u``, the node means' variance, scaled to the readings held out), smoothed
+    over the plate (GCV) and never below 0. None where the plate was read fewer than
+    :data:`MIN_REPETITIONS` times.
+
+    A residual map through every node is judged by held-out nodes across a gap of two
+    steps; held-out readings judge it where it is used, at the nodes of a full plate.
+    """
+    if measurement.repetitions < MIN_REPETITIONS:
+        return None
+    _, _, _, rows, cols = data.flat()
+    groups = held_out_readings(measurement, params, keep=data.valid)
+    per_reading = noise_u[None, :] * measurement.counts[rows, cols][:, None]  # (n, 2)
+    to_mm = device_scale(data) ** 2
+    out = []
+    for direction in ("forward", "inverse"):
+        total = np.zeros((rows.size, 2))
+        count = np.zeros((rows.size, 1))
+        for g in groups:
+            res = getattr(g, direction)[rows, cols]
+            ok = np.isfinite(res).all(axis=1)
+            held = per_reading[ok] / g.readings[rows, cols][ok][:, None]
+            if direction == "forward":
+                held = held @ to_mm.T
+            total[ok] += res[ok] ** 2 - held
+            count[ok] += 1
+        seen = count[:, 0] > 0
+        if seen.sum() < 4:
+            return None
+        z, _ = _smoothed(data.shape, rows[seen], cols[seen], total[seen] / count[seen])
+        out.append(np.maximum(0.0, z[rows, cols]))
+    return out[0], out[1]
+
+
 def uncertainty_of(
     model: CalibrationModel,
     data: NodeData,
@@ -295,20 +388,26 @@ def uncertainty_of(
     cv: CrossValidation,
     noise_u: FloatArray,
     noise_source: str,
+    held_readings: tuple[FloatArray, FloatArray] | None = None,
 ) -> Uncertainty:
-    """The uncertainty maps of a fitted calibration (see the module docstring)."""
-    U, X, w, rows, cols = data.flat()
+    """The uncertainty maps of a fitted calibration (see the module docstring).
+
+    ``held_readings``: :func:`held_out_reading_error2` of a residual map that does not
+    reach every node bilinearly (a spline, a coarser table, interpolation) on a plate
+    read often enough; it bounds the model error held-out nodes show."""
+    U, X, _, rows, cols = data.flat()
     fit_fwd = X - model.forward(U).points
     fit_inv = U - model.inverse(X).points
-    h_fwd, h_inv = _leverages(data, params, (fit_fwd, fit_inv), cv)
+    h_fwd, h_inv = _leverages(model, data, params, (fit_fwd, fit_inv), cv)
     # Device-unit noise in plate mm: through the affine part of the forward map.
-    A = fit_poly(U, X, w, 1, "legendre", what="device scale").poly.jacobian(U[:1])[0]
-    noise_x = (A**2) @ noise_u
+    noise_x = (device_scale(data) ** 2) @ noise_u
     maps: list[UncertaintyMap] = []
     info: dict[str, Any] = {}
-    for name, noise, h, cv_res in (
-        ("forward", noise_x, h_fwd, cv.forward / UM_PER_MM),
-        ("inverse", noise_u, h_inv, cv.inverse),
+    for k, (name, noise, h, cv_res) in enumerate(
+        (
+            ("forward", noise_x, h_fwd, cv.forward / UM_PER_MM),
+            ("inverse", noise_u, h_inv, cv.inverse),
+        )
     ):
         ok = np.isfinite(cv_res).all(axis=1)
         sq = cv_res[ok] ** 2
@@ -326,6 +425,9 @@ def uncertainty_of(
             # A residual map through every node: held-out nodes judge it across a gap
             # of two steps, the map is used across one; the gap's error bounds it.
             bias2 = np.minimum(bias2, between[rows, cols])
+        elif held_readings is not None:
+            # Any other residual map: held-out readings judge it at full density.
+            bias2 = np.minimum(bias2, np.maximum(0.0, held_readings[k] - noise[None, :] * h))
         node = np.sqrt(noise[None, :] * h + bias2)
         table = np.full((*data.shape, 2), np.nan)
         table[rows, cols] = node
@@ -346,15 +448,24 @@ def uncertainty_of(
     return Uncertainty(maps[0], maps[1], info)
 
 
+def bilinear_through_every_node(model: CalibrationModel) -> bool:
+    """A combined model whose residual maps are bilinear tables at every node (k = 1)."""
+    return (
+        isinstance(model, CombinedModel)
+        and isinstance(model.forward_table, ResidualTable)
+        and model.forward_table.step == 1
+    )
+
+
 def _between_nodes(model: CalibrationModel, direction: str) -> FloatArray | None:
     """(rows, cols, 2) squared error between the nodes of a bilinear residual map through
     every node (combined, k = 1; :func:`.models.residual.between_node_error2`); None for
     other models."""
-    if not isinstance(model, CombinedModel):
+    if not bilinear_through_every_node(model):
         return None
+    assert isinstance(model, CombinedModel)
     table = model.forward_table if direction == "forward" else model.inverse_table
-    if not isinstance(table, ResidualTable) or table.step != 1:
-        return None
+    assert isinstance(table, ResidualTable)
     return between_node_error2(table)
 
 

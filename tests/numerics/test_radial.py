@@ -265,3 +265,14 @@ def test_closed_form_cross_validation_equals_refitting(params) -> None:
         refit[idx] = (X[idx] - model.forward(U[idx]).points) * 1000.0
     tol = 1e-9 if params["method"] == "poly" else 0.02 * np.abs(refit).max()
     assert_allclose(cv.forward, refit, atol=tol)
+
+
+def test_the_variance_factor_is_the_diagonal_of_the_squared_smoother() -> None:
+    """diag(S Sᵀ) for S = (I + λP)⁻¹ as an explicit matrix; below diag S where it smooths."""
+    smoother = GridSmoother(6, 8)
+    P = np.kron(smoother.Py, np.eye(8)) + np.kron(np.eye(6), smoother.Px)
+    for lam in (1e-3, 0.7, 40.0):
+        S = np.linalg.inv(np.eye(48) + lam * P)
+        got = smoother.variance_factor(lam).ravel()
+        assert_allclose(got, np.diag(S @ S.T), rtol=1e-10)
+        assert np.all(got <= np.diag(S) + 1e-15)

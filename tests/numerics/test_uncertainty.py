@@ -30,6 +30,13 @@ CASES = [
     # its own sampling noise (RMS ratios 0.74–1.92 over three seeds).
     # what auto picks on it: a bilinear residual map through every node
     ("scanner", Plate(13, 20, 10.0, 10.0), 5, {"method": "combined", "degree": 3}),
+    # ... or a spline residual map (judged by held-out readings, 0.33 by held-out nodes)
+    (
+        "scanner",
+        Plate(13, 20, 10.0, 10.0),
+        5,
+        {"method": "combined", "degree": 3, "residual_interpolant": "spline"},
+    ),
     ("lens", camera_plate(9, 13), 5, {"method": "radial"}),
     ("lens", camera_plate(9, 13), 1, {"method": "radial"}),
     ("lens", camera_plate(13, 19), 3, {"method": "combined", "residual_interpolant": "spline"}),
@@ -374,3 +381,42 @@ def test_the_error_between_nodes_of_a_bilinear_map_is_estimated() -> None:
     true = np.mean((approx - field(pts[:, 0], pts[:, 1])) ** 2, axis=0)
     estimate = between_node_error2(table).reshape(-1, 2).mean(axis=0)
     np.testing.assert_allclose(estimate, true, rtol=0.25)
+
+
+def test_held_out_readings_judge_a_residual_map_at_full_density() -> None:
+    """The squared error held-out readings show, recomputed here: each reading held out
+    in turn (ℓ = 3), the method fitted on the means of the others, the residual at each
+    node against the held-out reading less that reading's noise (ℓ times the node
+    means' variance; forward through the device scale), averaged, smoothed."""
+    plate = Plate(9, 11, 10.0, 10.0)
+    sim = simulate_plate(plate, repetitions=3, noise_um=1.0, seed=4)
+    m = sim.measurement
+    params = FitParams.resolve(
+        overrides={"method": "combined", "degree": 3, "residual_interpolant": "spline"}
+    )
+    data = NodeData.of_measurement(m)
+    noise = np.nanmean(m.variance.reshape(-1, 2) / 3.0, axis=0)
+    got = unc.held_out_reading_error2(m, data, params, noise)
+    assert got is not None
+    _, X, _, rows, cols = data.flat()
+    jac = fit_poly(*data.flat()[:3], 1, "legendre").poly.jacobian(data.flat()[0][:1])[0]
+    expected = []
+    for direction in ("forward", "inverse"):
+        total = np.zeros((rows.size, 2))
+        for r in range(3):
+            others = np.delete(m.samples, r, axis=0)
+            model = fit_model(NodeData.of_measurement(Measurement(plate, others)), params)
+            held = m.samples[r][rows, cols]
+            if direction == "forward":
+                res = X - model.forward(held).points
+                var = (jac**2) @ (3.0 * noise)
+            else:
+                res = held - model.inverse(X).points
+                var = 3.0 * noise
+            total += res**2 - var
+        z, _ = unc._smoothed(data.shape, rows, cols, total / 3)
+        expected.append(np.maximum(0.0, z[rows, cols]))
+    np.testing.assert_allclose(got[0], expected[0], rtol=1e-9, atol=1e-18)
+    np.testing.assert_allclose(got[1], expected[1], rtol=1e-9, atol=1e-15)
+    twice = Measurement(plate, m.samples[:2])
+    assert unc.held_out_reading_error2(twice, NodeData.of_measurement(twice), params, noise) is None

@@ -328,6 +328,11 @@ class GridSmoother:
     def _gain(self, lam: float) -> FloatArray:
         return 1.0 / (1.0 + lam * self.penalty)
 
+    def variance_factor(self, lam: float) -> FloatArray:
+        """(rows, cols) diag(S Sᵀ) of the smoother S at λ on the complete lattice: the
+        share of the node values' noise variance a smoothed value keeps."""
+        return np.asarray((self.Vy**2) @ (self._gain(lam) ** 2) @ (self.Vx**2).T)
+
     def _apply(self, y: FloatArray, lam: float) -> FloatArray:
         return self.Vy @ (self._gain(lam) * (self.Vy.T @ y @ self.Vx)) @ self.Vx.T
 
