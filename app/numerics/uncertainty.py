@@ -11,15 +11,17 @@ device. Per output coordinate c and plate node i,
   the repetitions' variances where the plate was measured more than once, otherwise
   from the second differences along rows and columns of the residuals of a low-degree
   fit and of the calibration's own (a smooth distortion has almost none, noise has
-  Var = 6σ²), the smallest; in the forward direction mapped to plate mm by the
-  device's scale;
+  Var = 6σ²) and, for a poly or radial calibration, its residuals' mean square over
+  their degrees of freedom, the smallest; in the forward direction mapped to plate mm
+  by the device's scale;
 - h_i the leverage of node i: exact for the polynomial (the hat matrix of its
   weighted design) and the radial model (of its Jacobian at the solution); for the
   refitted methods, the mean leverage the cross-validation implies
   (h̄ = 1 − Σ e_fit·e_cv / Σ e_cv², exact for a linear smoother; 1 for interpolation);
 - b_c(i)² the model error at node i, the larger of two views of the cross-validation:
-  the held-out residuals smoothed over the plate (λ by GCV) and squared — a model's
-  error is spatially coherent and survives the smoothing, the noise does not — and the
+  the held-out residuals smoothed over the plate (λ by GCV) and squared, less the
+  share of their noise the smoothing keeps (diag(S Sᵀ) σ²(1 + h)) — a model's error is
+  spatially coherent and survives the smoothing, the noise mostly does not — and the
   plate-wide excess of the held-out residuals over the noise (E e_cv² = σ² +
   Var(prediction) + bias², so mean e_cv² − σ²(1 + mean h)), counted only beyond its own
   standard error; the second catches an error that varies faster than the plate step,
@@ -275,6 +277,27 @@ def _mean_leverage(fit_res: FloatArray, cv_res: FloatArray) -> FloatArray:
     return np.clip(h, 0.0, 1.0)
 
 
+def _residual_noise(
+    residuals: FloatArray, leverage: FloatArray, noise_u: FloatArray, source: str
+) -> tuple[FloatArray, str]:
+    """The smaller of ``noise_u`` and the residuals' mean square over their degrees of
+    freedom, Σ e² / Σ (1 − h), per coordinate, with its source.
+
+    A plate read once, fitted by a model of few parameters (poly, radial): the residuals
+    of the fit itself are the fullest estimate of the noise where the model fits (2n − p
+    degrees of freedom, against the few, overlapping second differences of a 5 × 7
+    plate, which read a lens plate's noise up to 2× high); a misfit inflates them, never
+    deflates them, so the smaller of the two is kept."""
+    ok = np.isfinite(residuals).all(axis=1)
+    dof = np.sum(1.0 - leverage[ok], axis=0)
+    if ok.sum() < 3 or not np.all(dof >= 1.0):
+        return noise_u, source
+    own = np.sum(residuals[ok] ** 2, axis=0) / dof
+    if np.all(own >= noise_u):
+        return noise_u, source
+    return np.minimum(noise_u, own), "the fit's residuals"
+
+
 def _spline_leverages(
     model: CalibrationModel, data: NodeData, params: FitParams
 ) -> tuple[FloatArray, FloatArray]:
@@ -399,6 +422,8 @@ def uncertainty_of(
     fit_fwd = X - model.forward(U).points
     fit_inv = U - model.inverse(X).points
     h_fwd, h_inv = _leverages(model, data, params, (fit_fwd, fit_inv), cv)
+    if noise_source == "second differences" and params.method in ("poly", "radial"):
+        noise_u, noise_source = _residual_noise(fit_inv, h_inv, noise_u, noise_source)
     # Device-unit noise in plate mm: through the affine part of the forward map.
     noise_x = (device_scale(data) ** 2) @ noise_u
     maps: list[UncertaintyMap] = []
@@ -419,7 +444,9 @@ def uncertainty_of(
         # Either view of the model error can miss what the other sees: a coherent local
         # misfit below the plate-wide significance, or an error that varies faster
         # than the plate step (the smoothing cannot keep it; the plate-wide excess does).
-        bias2 = np.maximum(_systematic(cv_res, data, rows, cols), excess[None, :])
+        # A held-out residual's noise: the reading's and the prediction's, σ²(1 + h).
+        held_var = noise[None, :] * (1.0 + h)
+        bias2 = np.maximum(_systematic(cv_res, data, rows, cols, held_var), excess[None, :])
         between = _between_nodes(model, name)
         if between is not None:
             # A residual map through every node: held-out nodes judge it across a gap
@@ -470,21 +497,28 @@ def _between_nodes(model: CalibrationModel, direction: str) -> FloatArray | None
 
 
 def _systematic(
-    cv_res: FloatArray, data: NodeData, rows: NDArray[np.int64], cols: NDArray[np.int64]
+    cv_res: FloatArray,
+    data: NodeData,
+    rows: NDArray[np.int64],
+    cols: NDArray[np.int64],
+    noise_var: FloatArray,
 ) -> FloatArray:
     """(n, 2) squared model error at each node: the held-out residuals smoothed over the
-    plate (λ by GCV), squared.
+    plate (λ by GCV), squared, less what their noise leaves in the smoothed field.
 
     A model's own error is spatially coherent, the noise in held-out residuals is not:
-    the smoothing keeps the first and averages the second away (on pure noise GCV
-    smooths down to the bilinear part, whose square is the few-parts-in-n variance that
-    the estimate's own noise leaves — an honest allowance for it).
+    the smoothing keeps the first and averages most of the second away. What it keeps of
+    the noise, diag(S Sᵀ) times the held-out residuals' variance ``noise_var`` (n, 2), is
+    taken off: on a small plate GCV smooths little, and 35 held-out residuals of a lens
+    model that fits read as a model error as large as the noise term.
     """
     ok = np.isfinite(cv_res).all(axis=1)
     if ok.sum() < 4:
         return np.zeros((rows.size, 2))
-    z, _ = _smoothed(data.shape, rows[ok], cols[ok], cv_res[ok])
-    return np.asarray(z[rows, cols] ** 2)
+    z, lambdas = _smoothed(data.shape, rows[ok], cols[ok], cv_res[ok])
+    smoother = grid_smoother(*data.shape)
+    kept = np.stack([smoother.variance_factor(lam)[rows, cols] for lam in lambdas], axis=1)
+    return np.asarray(np.maximum(0.0, z[rows, cols] ** 2 - kept * noise_var))
 
 
 #: The fields smoothed in the current :func:`smoothing_scope` (None: none open).

@@ -38,6 +38,8 @@ CASES = [
         {"method": "combined", "degree": 3, "residual_interpolant": "spline"},
     ),
     ("lens", camera_plate(9, 13), 5, {"method": "radial"}),
+    # the coarse camera plate read once, the accuracy issue's own case
+    ("lens", camera_plate(5, 7), 1, {"method": "auto"}),
     ("lens", camera_plate(9, 13), 1, {"method": "radial"}),
     ("lens", camera_plate(13, 19), 3, {"method": "combined", "residual_interpolant": "spline"}),
 ]
@@ -420,3 +422,50 @@ def test_held_out_readings_judge_a_residual_map_at_full_density() -> None:
     np.testing.assert_allclose(got[1], expected[1], rtol=1e-9, atol=1e-15)
     twice = Measurement(plate, m.samples[:2])
     assert unc.held_out_reading_error2(twice, NodeData.of_measurement(twice), params, noise) is None
+
+
+def test_a_plate_read_once_takes_the_noise_from_the_fit_residuals_where_smaller() -> None:
+    """Poly 3 on a 6 × 8 plate read once: Σ e² / Σ (1 − h) of the inverse fit's own
+    residuals (an independent least squares here), where it is below the second
+    differences' estimate, and the source says so."""
+    plate = Plate(6, 8, 10.0, 10.0)
+    sim = simulate_plate(plate, repetitions=1, noise_um=1.0, seed=11)
+    result = fit(sim.measurement, FitParams(method="poly", degree=3))
+    info = result.model.uncertainty.info
+    data = NodeData.of_measurement(sim.measurement)
+    U, X, _, _, _ = data.flat()
+    s, t = Window.of(X).normalise(X)
+    V = vander2d(s, t, 3, "legendre")
+    coef, *_ = np.linalg.lstsq(V, U, rcond=None)
+    e = U - V @ coef
+    h = np.sum(np.linalg.qr(V)[0] ** 2, axis=1)
+    own = np.sum(e**2, axis=0) / np.sum(1.0 - h)
+    diff, source = unc.reading_noise(sim.measurement, data, None)
+    assert source == "second differences"
+    expected = np.minimum(own, diff) if np.any(own < diff) else diff
+    np.testing.assert_allclose(np.array(info["inverse"]["noise"]) ** 2, expected, rtol=1e-9)
+    assert info["noise_source"] == ("the fit's residuals" if np.any(own < diff) else source)
+
+
+def test_the_noise_a_smoothing_keeps_is_not_a_model_error() -> None:
+    """Held-out residuals of pure noise on a 5 × 7 plate: the smoothed field squared less
+    diag(S Sᵀ) times their variance (S as an explicit matrix at the λ chosen), never
+    below 0 — and far below the plain square."""
+    from app.numerics.models.residual import grid_smoother
+
+    rng = np.random.default_rng(2)
+    plate = Plate(5, 7, 10.0, 10.0)
+    data = NodeData.of_measurement(simulate_plate(plate, repetitions=1, seed=1).measurement)
+    _, _, _, rows, cols = data.flat()
+    res = rng.normal(0.0, 1e-3, (rows.size, 2))
+    var = np.full((rows.size, 2), 1e-6)
+    got = unc._systematic(res, data, rows, cols, var)
+    z, lambdas = unc._smoothed(data.shape, rows, cols, res)
+    smoother = grid_smoother(5, 7)
+    P = np.kron(smoother.Py, np.eye(7)) + np.kron(np.eye(5), smoother.Px)
+    for c, lam in enumerate(lambdas):
+        S = np.linalg.inv(np.eye(35) + lam * P)  # λ up to 1e8: ~1e-8 relative
+        np.testing.assert_allclose(S @ res[:, c], z[..., c].ravel(), rtol=0, atol=1e-10)
+        expected = np.maximum(0.0, (S @ res[:, c]) ** 2 - np.diag(S @ S.T) * 1e-6)
+        np.testing.assert_allclose(got[:, c], expected, rtol=0, atol=1e-13)
+    assert got.mean() < 0.5 * (z[rows, cols] ** 2).mean()
