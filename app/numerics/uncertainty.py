@@ -373,7 +373,7 @@ def held_out_reading_error2(
     Var(held-out mean): the mean over the groups less the held-out readings' noise
     (``noise_u``, the node means' variance, scaled to the readings held out), smoothed
     over the plate (GCV) and never below 0. None where the plate was read fewer than
-    :data:`MIN_REPETITIONS` times.
+    :data:`MIN_REPETITIONS` times or where a group's fit fails.
 
     A residual map through every node is judged by held-out nodes across a gap of two
     steps; held-out readings judge it where it is used, at the nodes of a full plate.
@@ -381,7 +381,10 @@ def held_out_reading_error2(
     if measurement.repetitions < MIN_REPETITIONS:
         return None
     _, _, _, rows, cols = data.flat()
-    groups = held_out_readings(measurement, params, keep=data.valid)
+    try:
+        groups = held_out_readings(measurement, params, keep=data.valid)
+    except CalibrationError:  # a group's fit fails (too few nodes left): no bound
+        return None
     per_reading = noise_u[None, :] * measurement.counts[rows, cols][:, None]  # (n, 2)
     to_mm = device_scale(data) ** 2
     out = []

@@ -469,3 +469,19 @@ def test_the_noise_a_smoothing_keeps_is_not_a_model_error() -> None:
         expected = np.maximum(0.0, (S @ res[:, c]) ** 2 - np.diag(S @ S.T) * 1e-6)
         np.testing.assert_allclose(got[:, c], expected, rtol=0, atol=1e-13)
     assert got.mean() < 0.5 * (z[rows, cols] ** 2).mean()
+
+
+def test_no_bound_from_held_out_readings_where_a_group_cannot_be_fitted() -> None:
+    """Readings 2 and 3 saw four nodes only: without the first the method cannot be
+    fitted, so held-out readings give no bound (and the fit goes on without one)."""
+    plate = Plate(7, 9, 10.0, 10.0)
+    samples = np.array(simulate_plate(plate, repetitions=3, seed=6).measurement.samples)
+    samples[1:, 2:, :] = np.nan
+    samples[1:, :, 2:] = np.nan
+    m = Measurement(plate, samples)
+    params = FitParams.resolve(
+        overrides={"method": "combined", "degree": 3, "residual_interpolant": "spline"}
+    )
+    data = NodeData.of_measurement(m)
+    assert unc.held_out_reading_error2(m, data, params, np.array([1e-6, 1e-6])) is None
+    assert fit(m, FitParams(**params.to_dict())).model.uncertainty is not None
