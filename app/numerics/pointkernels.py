@@ -422,9 +422,12 @@ def patch_fixed_point(
     is within ``ftol`` (mm) — a calibration whose residual map is small, as on a lens
     model — and otherwise checked by fixed-point steps: a step s leaves an error of at
     most s·L/(1 − L) (Banach), usually within ``ftol`` after the first; outside the
-    table or for L ≥ 1/2 the step itself must be. ``bad`` where no step met it within
-    ``maxit`` (those rows are NaN); ``ood`` where the solution leaves ``rect`` widened
-    by ``tol``.
+    table or for L ≥ 1/2 the step itself must be. Where M is finite, L is the point's
+    own: ‖T′(b)‖ + M·R on the ball of radius R = 2 max(|T(b)|, |Δ|)/(1 − L) about b, which
+    holds the iterates and the solution (inside the table; the table-wide L is ~30×
+    larger on a film scanner's map, and its stop took a third step). ``bad`` where no
+    step met it within ``maxit`` (those rows are NaN); ``ood`` where the solution leaves
+    ``rect`` widened by ``tol``.
 
     Passes over a block, not one point at a time: each point's steps form one long
     chain of dependent loads and divisions, and independent points in a pass let the
@@ -445,6 +448,7 @@ def patch_fixed_point(
     n_pts = base.shape[0]
     xs = np.empty(BLOCK)
     ys = np.empty(BLOCK)
+    qs = np.empty(BLOCK)
     done = np.empty(BLOCK, dtype=np.bool_)
     blk = fetch_add(counter, 0)
     while 0 <= blk < n_blk:
@@ -478,6 +482,20 @@ def patch_fixed_point(
             still = (fx >= 0.0) & (fx <= last_x) & (fy >= 0.0) & (fy <= last_y)
             step2 = (x - bx) * (x - bx) + (y - by) * (y - by)
             done[i] = (w != 0.0) & still & (newton * step2 <= ftol)
+            qs[i] = q
+            if not done[i] and curv < np.inf:
+                # The point's own contraction bound on the ball about b (in the table).
+                radius = 2.0 * np.sqrt(max(step2, vx * vx + vy * vy)) / (1.0 - min(lip, 0.5))
+                tx = xs_ * sx
+                ty = yt_ * sy
+                local = np.sqrt(tx * tx + jb * jb + jc * jc + ty * ty) + curv * radius
+                gx = (bx - lat[0]) * lat[2]
+                gy = (by - lat[1]) * lat[3]
+                rx = radius * lat[2]
+                ry = radius * lat[3]
+                inner = (gx >= rx) & (gx <= last_x - rx) & (gy >= ry) & (gy <= last_y - ry)
+                if inner & (local < lip):
+                    qs[i] = local / (1.0 - local)
         # The first fixed-point step: it checks Newton's and usually finishes it.
         for i in range(m):
             if done[i]:
@@ -491,7 +509,7 @@ def patch_fixed_point(
             xs[i] = bx + dx
             ys[i] = by + dy
             inside = _in_cell(s, t)
-            done[i] = _settled(bx + dx - x, by + dy - y, inside, q, ftol)
+            done[i] = _settled(bx + dx - x, by + dy - y, inside, qs[i], ftol)
         # The rest, point by point.
         for i in range(m):
             if done[i]:
@@ -504,7 +522,7 @@ def patch_fixed_point(
                 cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, x, y)
                 dx, dy = _patch_eval(coef[cy, cx], s, t)
                 inside = _in_cell(s, t)
-                settled = _settled(bx + dx - x, by + dy - y, inside, q, ftol)
+                settled = _settled(bx + dx - x, by + dy - y, inside, qs[i], ftol)
                 x = bx + dx
                 y = by + dy
                 if settled:

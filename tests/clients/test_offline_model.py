@@ -87,7 +87,9 @@ def same(service: Any, offline: Any) -> None:
     a, b = service.points, offline.points
     assert_array_equal(np.isnan(a), np.isnan(b))
     finite = np.isfinite(a)
-    assert np.abs(a[finite] - b[finite]).max() <= 1e-9  # device units, or mm forward
+    # device units, or mm forward; far outside the plate a spline forward extrapolates
+    # to ~1e5, where the two evaluation orders differ by rounding (1e-13 of the value)
+    assert np.all(np.abs(a[finite] - b[finite]) <= 1e-9 + 1e-13 * np.abs(a[finite]))
     assert_array_equal(np.flatnonzero(service.out_of_domain), offline.out_of_domain)
     assert_array_equal(np.flatnonzero(service.not_converged), offline.not_converged)
 
@@ -153,3 +155,14 @@ def test_the_client_imports_neither_the_service_nor_its_frameworks() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd="/"
     )
     assert out.stdout.strip() == ""
+
+
+def test_where_the_forward_table_is_read_is_checked() -> None:
+    _, spline = exported({"method": "combined", "degree": 3, "residual_interpolant": "spline"})
+    assert spline["forward_table_at"] == "base"
+    with pytest.raises(ModelFormatError, match="forward_table_at must be 'ideal' or"):
+        load_model({**spline, "forward_table_at": "lattice"})
+    _, bilinear = exported({"method": "combined", "degree": 3})
+    assert bilinear["forward_table_at"] == "ideal"
+    with pytest.raises(ModelFormatError, match="for a spline, 'base'; got 'base'"):
+        load_model({**bilinear, "forward_table_at": "base"})

@@ -42,37 +42,72 @@ def test_forward_solves_the_fixed_point_equation() -> None:
 
 
 @pytest.mark.parametrize("base", ["poly", "radial"])
-def test_the_spline_forward_solves_its_equation_within_the_tolerance(base: str) -> None:
-    """Newton's first step and the contraction bound (a stop one step earlier than
-    the plain iteration) still solve x = B(u) + T(x) to the fixed-point tolerance,
-    and the bound is above ‖T′‖ sampled densely by central differences."""
+def test_the_spline_forward_reads_its_table_at_the_base_image(base: str) -> None:
+    """x = b + S(b), b = B(u), in one evaluation; the exact inverse solves b + S(b) = x to
+    the fixed-point tolerance (Newton's step and the contraction bound), and the bound
+    is above ‖S′‖ sampled densely by central differences."""
     plate = Plate(13, 17, 10.0, 10.0)
     sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate), noise_um=0.5, seed=6)
     data = node_data(sim)
     model = fit_combined(data, 3, "legendre", 1, "lsq", base=base, interpolant="spline")
+    assert model.forward_on_base and model.to_dict()["forward_table_at"] == "base"
+    lat = model.lattice
     xy = points_on_plate(plate, 5000, seed=7)
     uv = model.inverse(xy, exact=True).points
     x = model.forward(uv).points
-    p = model.forward_base(uv)
-    d = np.zeros_like(x)
-    model.forward_table.add_to(model.lattice, x, d)
-    assert np.abs(x - (p + d)).max() <= model._fixed_point_tol
-    assert_allclose(x, xy, rtol=0, atol=1e-9)
+    b = model.forward_base(uv)
+    s = np.zeros_like(b)
+    model.forward_table.add_to(lat, b, s)
+    assert_allclose(x, b + s, rtol=0, atol=1e-13)
+    assert_allclose(x, xy, rtol=0, atol=1e-9)  # the round trip
+    # b + S(b) = x for the inverse's b, within the fixed-point tolerance of the solution
+    # the plain iteration b = x − S(b) reaches at its limit (the kernel stops by each
+    # point's own contraction bound)
+    ref = xy.copy()
+    for _ in range(60):
+        step = np.zeros_like(ref)
+        model.forward_table.add_to(lat, ref, step)
+        ref = xy - step
+    b_kernel, bad = model._base_image_of(np.ascontiguousarray(xy))
+    assert not bad.any()
+    assert np.abs(b_kernel - ref).max() <= model._fixed_point_tol
+    assert np.abs(b + s - xy).max() <= model._fixed_point_tol + 1e-12
+    nodes = lat.nodes().reshape(-1, 2)
+    on_nodes = model.forward(model.inverse(nodes, exact=True).points).points
+    assert_allclose(on_nodes, nodes, rtol=0, atol=1e-9)
     h = 1e-4
     grad = []
     for shift in ([h, 0.0], [0.0, h]):
         hi, lo = np.zeros_like(xy), np.zeros_like(xy)
-        model.forward_table.add_to(model.lattice, xy + shift, hi)
-        model.forward_table.add_to(model.lattice, xy - np.array(shift), lo)
+        model.forward_table.add_to(lat, xy + shift, hi)
+        model.forward_table.add_to(lat, xy - np.array(shift), lo)
         grad.append((hi - lo) / (2 * h))
     sampled = np.sqrt(sum(np.sum(g**2, axis=1) for g in grad)).max()
     assert sampled <= model._contraction < 50 * sampled
 
 
-def test_a_small_residual_map_is_solved_by_the_newton_step_alone() -> None:
+def test_the_base_image_table_puts_each_node_value_at_its_image() -> None:
+    """residual.base_image_table: S(x_j − z_j) = z_j at every lattice node, to rounding."""
+    from app.numerics.lattice import Lattice
+    from app.numerics.models.residual import base_image_table
+
+    lat = Lattice(6, 8, 10.0, 10.0, 0.0, 0.0)
+    rng = np.random.default_rng(1)
+    z = rng.normal(0.0, 3e-3, (6, 8, 2))  # µm-sized residuals, mm
+    table = base_image_table(lat, z, {})
+    sites = (lat.nodes() - z).reshape(-1, 2)
+    at = np.zeros_like(sites)
+    table.add_to(lat, sites, at)
+    assert_allclose(at, z.reshape(-1, 2), rtol=0, atol=1e-15)
+    plain = np.zeros_like(sites)
+    table.add_to(lat, lat.nodes().reshape(-1, 2), plain)
+    assert np.abs(plain - z.reshape(-1, 2)).max() > 1e-7  # not a table of the ideal nodes
+
+
+def test_a_small_residual_map_is_inverted_by_the_newton_step_alone() -> None:
     """On a lens model with a spline residual (sub-micron residuals) the Newton step's
-    a-priori bound already meets the tolerance: the answer solves x = B(u) + T(x), and
-    the curvature bound is above ‖T″‖ sampled by second differences."""
+    a-priori bound already meets the tolerance in the exact inverse's fixed point
+    b = x − S(b), and the curvature bound is above ‖S″‖ sampled by second differences."""
     plate = camera_plate(13, 19)
     device = SimulatedDevice.camera_lens("brown-barrel", plate)
     sim = simulate_plate(plate, device, noise_um=0.5, seed=3)
@@ -81,10 +116,10 @@ def test_a_small_residual_map_is_solved_by_the_newton_step_alone() -> None:
     )
     xy = points_on_plate(plate, 5000, seed=8)
     uv = model.inverse(xy, exact=True).points
-    x = model.forward(uv).points
-    d = np.zeros_like(x)
-    model.forward_table.add_to(model.lattice, x, d)
-    assert np.abs(x - (model.forward_base(uv) + d)).max() <= model._fixed_point_tol
+    b = model.forward_base(uv)
+    s = np.zeros_like(b)
+    model.forward_table.add_to(model.lattice, b, s)
+    assert np.abs(b + s - xy).max() <= model._fixed_point_tol + 1e-12
     h = 1e-3
     second = []
     for e in (np.array([h, 0.0]), np.array([0.0, h])):
@@ -94,7 +129,7 @@ def test_a_small_residual_map_is_solved_by_the_newton_step_alone() -> None:
         second.append((hi - 2 * mid + lo) / h**2)
     sampled = np.sqrt(sum(np.sum(g**2, axis=1) for g in second)).max()
     assert sampled <= model._curvature
-    residual = np.abs(d).max()
+    residual = np.abs(s).max()
     newton_bound = 0.5 * model._curvature * (2 * residual) ** 2
     assert newton_bound < model._fixed_point_tol  # so the step alone is accepted
 
@@ -181,3 +216,26 @@ def test_combined_beats_its_own_stage_one(mode: str) -> None:
     combined = np.abs(model.forward(U).points - X).max()
     stage1 = np.abs(model.forward_base(U) - X).max()
     assert combined < 0.2 * stage1
+
+
+def test_a_spline_document_without_forward_table_at_is_read_on_the_ideal_lattice() -> None:
+    """A spline model stored before the field existed: x = B(u) + T(x) by the fixed point
+    (to its tolerance); a bilinear table read at the base image is refused by name."""
+    from app.numerics.errors import ParameterError
+    from app.numerics.models.combined import CombinedModel
+
+    plate = Plate(9, 11, 10.0, 10.0)
+    sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate), noise_um=0.5, seed=2)
+    model = fit_combined(node_data(sim), 3, "legendre", 1, "lsq", interpolant="spline")
+    doc = model.to_dict()
+    del doc["forward_table_at"]
+    legacy = CombinedModel.from_dict(doc)
+    assert not legacy.forward_on_base
+    uv = model.inverse(points_on_plate(plate, 2000, seed=3), exact=True).points
+    x = legacy.forward(uv).points
+    t = np.zeros_like(x)
+    legacy.forward_table.add_to(legacy.lattice, x, t)
+    assert np.abs(x - (legacy.forward_base(uv) + t)).max() <= legacy._fixed_point_tol
+    bilinear = fit_combined(node_data(sim), 3, "legendre", 1, "lsq").to_dict()
+    with pytest.raises(ParameterError, match="forward_table_at 'base' needs a spline"):
+        CombinedModel.from_dict({**bilinear, "forward_table_at": "base"})

@@ -4,8 +4,10 @@ Stage 1 is a low-degree polynomial (the 1986 method) or the radial lens model;
 stage 2 tabulates its residuals on the ideal lattice, as a bilinear table every k
 nodes (``nodes`` or ``lsq`` values) or as a smoothing spline at every node.
 The polynomial base with a bilinear table runs the fused ``combined_forward``
-kernel, which reproduces the original method bit for bit; every other pairing
-evaluates the base, then solves the fixed point on the residual map's patches.
+kernel, which reproduces the original method bit for bit; a bilinear table on the
+radial base evaluates the base, then solves the fixed point on its patches. A
+spline's forward map is a function of the base image instead (x = b + S(b), one
+evaluation a point), and its exact inverse carries the fixed point b = x − S(b).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from .. import kernel_calls
+from ..errors import ParameterError
 from ..lattice import Lattice, NodeData
 from ..poly import Conditioning, Poly2D, fit_poly
 from .base import (
@@ -64,9 +67,12 @@ def solve_base(
 class CombinedModel(CalibrationModel):
     """A base map plus residual maps on the ideal lattice.
 
-    Forward: x = B(u) + D(x), solved by fixed-point iteration from x = B(u).
+    Forward: x = B(u) + D(x), solved by fixed-point iteration from x = B(u); with
+    ``forward_on_base`` (every spline fitted since the format carries it) x = b + S(b),
+    b = B(u), S the forward table read at the base image.
     Inverse: u = B'(x) + E(x), B' the separately fitted inverse base and E its
-    residual map, or the exact inverse: B(u) = x − D(x) solved by Newton on B.
+    residual map, or the exact inverse: B(u) = x − D(x) solved by Newton on B (with
+    ``forward_on_base``, B(u) = b for the b with b + S(b) = x).
     """
 
     method: ClassVar[str] = "combined"
@@ -79,9 +85,11 @@ class CombinedModel(CalibrationModel):
     inverse_mode: str = "fit"
     forward_conditioning: Conditioning | dict[str, Any] | None = None
     inverse_conditioning: Conditioning | dict[str, Any] | None = None
+    forward_on_base: bool = False
     _rect: FloatArray = field(init=False, repr=False)
     _orient: float = field(init=False, repr=False)
     _patches: PatchTable | None = field(init=False, repr=False)
+    _negated: PatchTable | None = field(init=False, repr=False)
     _contraction: float = field(init=False, repr=False)
     _curvature: float = field(init=False, repr=False)
 
@@ -95,6 +103,14 @@ class CombinedModel(CalibrationModel):
         if not self.is_1986:
             patches = PatchTable.of_bilinear(table) if isinstance(table, ResidualTable) else table
         object.__setattr__(self, "_patches", patches)
+        negated = None
+        if self.forward_on_base:
+            if not isinstance(table, PatchTable):
+                raise ParameterError(
+                    "forward_table_at 'base' needs a spline forward table", "forward_table_at"
+                )
+            negated = PatchTable(table.step, table.idx_x, table.idx_y, -table.coef)
+        object.__setattr__(self, "_negated", negated)
         lip = 0.0 if patches is None else contraction_bound(patches, self.lattice)
         object.__setattr__(self, "_contraction", lip)
         # A bilinear table's slope jumps from cell to cell: no bound on T″ holds across
@@ -129,6 +145,11 @@ class CombinedModel(CalibrationModel):
         return FIXED_POINT_TOL * (1.0 + self.lattice.span)
 
     def _forward(self, pts: FloatArray) -> TransformResult:
+        if self.forward_on_base:
+            out = self.forward_base(pts)
+            self.forward_table.add_to(self.lattice, out, out)  # x = b + S(b), in place
+            ood = kernel_calls.rect_ood(out, self._rect, self._dom_tol)
+            return TransformResult(out, ood, np.zeros(pts.shape[0], dtype=np.bool_))
         if self._patches is None:
             p, tab = self.forward_base, self.forward_table
             assert isinstance(p, Poly2D) and isinstance(tab, ResidualTable)
@@ -164,16 +185,42 @@ class CombinedModel(CalibrationModel):
         )
 
     def _inverse_exact(self, pts: FloatArray) -> TransformResult:
-        # forward(u) = x  ⇔  B(u) = x − D(x), with x known: Newton on B alone.
-        targets = np.array(pts)
-        correction = np.zeros_like(pts)
-        self.forward_table.add_to(self.lattice, pts, correction)
-        targets -= correction
+        if self.forward_on_base:
+            # forward(u) = x  ⇔  B(u) = b with b = x − S(b): the fixed point first.
+            targets, unsolved = self._base_image_of(pts)
+        else:
+            # forward(u) = x  ⇔  B(u) = x − D(x), with x known: Newton on B alone.
+            targets = np.array(pts)
+            correction = np.zeros_like(pts)
+            self.forward_table.add_to(self.lattice, pts, correction)
+            targets -= correction
+            unsolved = None
         # From the fitted inverse's base alone: its residual map would cost a table
         # lookup to save Newton about one step, which costs less (1.3× overall).
         start = self.inverse_base(pts)
         out, bad = solve_base(self.forward_base, targets, start, self._orient)
+        if unsolved is not None and unsolved.any():
+            bad |= unsolved
+            out[unsolved] = np.nan
         return TransformResult(out, self._inverse_domain(pts), bad)
+
+    def _base_image_of(self, pts: FloatArray) -> tuple[FloatArray, BoolArray]:
+        """The b with b + S(b) = pts, and the mask of points where it was not found:
+        b = pts + (−S)(b), the forward kernel's fixed point on the negated table."""
+        negated = self._negated
+        assert negated is not None
+        b, _, bad = kernel_calls.patch_fixed_point(
+            pts,
+            negated,
+            self.lattice,
+            contraction=self._contraction,
+            curvature=self._curvature,
+            rect=self._rect,
+            domain_tol=self._dom_tol,
+            tol=self._fixed_point_tol,
+            maxit=FIXED_POINT_MAXIT,
+        )
+        return b, bad
 
     @property
     def conditioning(self) -> dict[str, Any]:
@@ -188,6 +235,9 @@ class CombinedModel(CalibrationModel):
             "inverse": self.inverse_base.to_dict(),
             "forward_table": self.forward_table.to_dict(),
             "inverse_table": self.inverse_table.to_dict(),
+            # where the forward table is read: at the ideal position x (x = B(u) + D(x))
+            # or at the base image b = B(u) (x = b + S(b))
+            "forward_table_at": "base" if self.forward_on_base else "ideal",
         }
 
     @classmethod
@@ -203,6 +253,7 @@ class CombinedModel(CalibrationModel):
             table.from_dict(d["inverse_table"]),
             float(d["domain_margin"]),
             str(d["inverse_mode"]),
+            forward_on_base=d.get("forward_table_at", "ideal") == "base",
         )
 
 
@@ -267,16 +318,17 @@ def fit_combined(
     ires[valid] = U - inv(X)
     ftab: ResidualMap
     itab: ResidualMap
-    if interpolant == "spline":
+    on_base = interpolant == "spline"
+    if on_base:
         fnoise, inoise = _residual_noise(data, fwd, U)
-        ftab = spline_table(data.lattice, valid, fres, fnoise)
+        ftab = spline_table(data.lattice, valid, fres, fnoise, on_base_image=True)
         itab = spline_table(data.lattice, valid, ires, inoise)
     else:
         k = min(residual_step, max(data.lattice.rows, data.lattice.cols) - 1)
         ftab = build_residual_table(data.lattice, valid, fres, data.weights, k, residual_values)
         itab = build_residual_table(data.lattice, valid, ires, data.weights, k, residual_values)
     parts = (data.lattice, fwd, inv, ftab, itab)
-    model = CombinedModel(*parts, 0.0, inverse_mode, fcond, icond)
+    model = CombinedModel(*parts, 0.0, inverse_mode, fcond, icond, on_base)
     fitted = model._forward(np.ascontiguousarray(U)).points
     margin = outline_margin(data.lattice, valid, X, fitted)
-    return CombinedModel(*parts, margin, inverse_mode, fcond, icond)
+    return CombinedModel(*parts, margin, inverse_mode, fcond, icond, on_base)

@@ -476,13 +476,18 @@ def spline_table(
     valid: BoolArray,
     residuals: FloatArray,
     noise_var: FloatArray | None = None,
+    *,
+    on_base_image: bool = False,
 ) -> PatchTable:
     """Smoothing-spline residual map: node values smoothed with λ chosen per output
     (by the unbiased risk estimate where ``noise_var``, the (2,) noise variance of the
     residuals, is known; by GCV otherwise), then interpolated between nodes by the
     bicubic (not-a-knot) spline.
 
-    ``residuals`` (rows, cols, 2), NaN at missing nodes.
+    ``residuals`` (rows, cols, 2), NaN at missing nodes. ``on_base_image``: the map of
+    a forward x = b + S(b), a function of the base map's image b — through the smoothed
+    value z_j at b = x_j − z_j, where the node's image lies (:func:`on_base_image`) —
+    instead of the ideal position x.
     """
     rows, cols = lattice.rows, lattice.cols
     smoother = grid_smoother(rows, cols)
@@ -491,7 +496,40 @@ def spline_table(
     for o, name in enumerate(("x", "y")):
         var = None if noise_var is None else float(noise_var[o])
         smoothed[..., o], info[name] = smoother.smooth(residuals[..., o], valid, var)
+    if on_base_image:
+        return base_image_table(lattice, smoothed, info)
     return PatchTable(1, coarse_indices(cols, 1), coarse_indices(rows, 1), _bicubic(smoothed), info)
+
+
+#: Corrections of the lattice values of a base-image table: each shrinks the error by
+#: the map's slope times its size (~1e-6 on a plate), so two or three reach rounding.
+BASE_IMAGE_STEPS = 8
+
+
+def base_image_table(lattice: Lattice, z: FloatArray, info: dict[str, Any]) -> PatchTable:
+    """The bicubic table S through (p_j, z_j), p_j = x_j − z_j, at every lattice node j:
+    then x = b + S(b) sends the base image p_j of node j to x_j exactly, in one
+    evaluation, where a table on the ideal lattice, x = b + D(x), is a fixed point.
+
+    S is the bicubic spline of lattice values T with S(p_j) = z_j, found by correcting
+    T by the misfit z − S(p) until it is at rounding level (p_j is within the map's size,
+    µm, of x_j: each correction leaves its slope times that)."""
+    rows, cols = lattice.rows, lattice.cols
+    idx_x, idx_y = coarse_indices(cols, 1), coarse_indices(rows, 1)
+    sites = np.ascontiguousarray((lattice.nodes() - z).reshape(-1, 2))
+    target = z.reshape(-1, 2)
+    values = z.copy()
+    limit = 1e-15 * (1.0 + float(np.max(np.abs(z))))
+    table = PatchTable(1, idx_x, idx_y, _bicubic(values), info)
+    for _ in range(BASE_IMAGE_STEPS):
+        at = np.zeros_like(sites)
+        table.add_to(lattice, sites, at)
+        misfit = target - at
+        if float(np.max(np.abs(misfit))) <= limit:
+            break
+        values = values + misfit.reshape(z.shape)
+        table = PatchTable(1, idx_x, idx_y, _bicubic(values), info)
+    return table
 
 
 def _bicubic(values: FloatArray) -> FloatArray:

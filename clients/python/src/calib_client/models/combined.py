@@ -3,8 +3,10 @@
 The base is a polynomial (``"base": "poly"``, the 1986 method) or a Brown–Conrady
 map (``"radial"``); the residual maps are bilinear tables every k nodes
 (``"residual_interpolant": "bilinear"``) or bicubic patches (``"spline"``).
-Forward: x = B(u) + D(x), solved by fixed-point iteration from x = B(u). Inverse:
-u = B'(x) + E(x); exact inverse: Newton on B(u) = x − D(x) from u = B'(x).
+Forward: x = B(u) + D(x), solved by fixed-point iteration from x = B(u), or — where
+``"forward_table_at"`` is ``"base"`` (the service's splines) — x = b + S(b) with
+b = B(u). Inverse: u = B'(x) + E(x); exact inverse: Newton on B(u) = x − D(x) from
+u = B'(x), or on B(u) = b for the b with b + S(b) = x (fixed-point iteration).
 """
 
 from __future__ import annotations
@@ -40,11 +42,23 @@ class CombinedEvaluator:
     inverse_table: Table
     domain_margin: float
     solver: Solver
+    table_at_base: bool = False
 
     def forward(self, pts: FloatArray) -> Evaluation:
         p = self.forward_base(pts)
+        margin = self.domain_margin + self.lattice.domain_tolerance
+        if self.table_at_base:
+            x = p + self.forward_table(self.lattice, p)
+            ood = outside_rect(x, self.lattice.rect, margin)
+            return Evaluation(x, ood, no_flags(len(pts)))
+        x, converged = self._fixed_point(p, 1.0)
+        return Evaluation(x, outside_rect(x, self.lattice.rect, margin), ~converged)
+
+    def _fixed_point(self, p: FloatArray, sign: float) -> tuple[FloatArray, np.ndarray]:
+        """x = p + sign·T(x) by plain iteration from x = p (NaN where the step stays
+        above the tolerance), and the mask of points that converged."""
         x = p.copy()
-        n = len(pts)
+        n = len(p)
         converged = np.zeros(n, dtype=bool)
         active = np.arange(n)
         tol = self.solver.fixed_point_tol * (1.0 + self.lattice.span)
@@ -52,15 +66,14 @@ class CombinedEvaluator:
             if active.size == 0:
                 break
             xa = x[active]
-            xn = p[active] + self.forward_table(self.lattice, xa)
+            xn = p[active] + sign * self.forward_table(self.lattice, xa)
             step = np.max(np.abs(xn - xa), axis=1)
             x[active] = xn
             done = step <= tol
             converged[active[done]] = True
             active = active[~done]
-        margin = self.domain_margin + self.lattice.domain_tolerance
         x[~converged] = np.nan
-        return Evaluation(x, outside_rect(x, self.lattice.rect, margin), ~converged)
+        return x, converged
 
     def inverse_fit(self, pts: FloatArray) -> Evaluation:
         out = self.inverse_base(pts) + self.inverse_table(self.lattice, pts)
@@ -68,9 +81,16 @@ class CombinedEvaluator:
         return Evaluation(out, ood, no_flags(len(pts)))
 
     def inverse_exact(self, pts: FloatArray) -> Evaluation:
-        targets = pts - self.forward_table(self.lattice, pts)
+        unsolved = no_flags(len(pts))
+        if self.table_at_base:
+            targets, converged = self._fixed_point(pts, -1.0)  # b = x − S(b)
+            unsolved = ~converged
+        else:
+            targets = pts - self.forward_table(self.lattice, pts)
         start = self.inverse_base(pts)
-        out, bad = solve_base(self.forward_base, targets, start, self.solver)
+        out, bad = solve_base(self.forward_base, np.nan_to_num(targets), start, self.solver)
+        bad = bad | unsolved
+        out[bad] = np.nan
         ood = outside_rect(pts, self.lattice.rect, self.lattice.domain_tolerance)
         return Evaluation(out, ood, bad)
 
@@ -87,6 +107,11 @@ def build(d: dict[str, Any], solver: Solver) -> CombinedEvaluator:
             f"residual_interpolant must be 'bilinear' or 'spline', got {interpolant!r}"
         )
     table = tables[interpolant]
+    at = d.get("forward_table_at", "ideal")
+    if at not in ("ideal", "base") or (at == "base" and interpolant != "spline"):
+        raise ModelFormatError(
+            f"forward_table_at must be 'ideal' or, for a spline, 'base'; got {at!r}"
+        )
     return CombinedEvaluator(
         Lattice.from_dict(field(d, "lattice", "model")),
         base_from_dict(field(d, "forward", "model"), "forward"),
@@ -95,4 +120,5 @@ def build(d: dict[str, Any], solver: Solver) -> CombinedEvaluator:
         table.from_dict(field(d, "inverse_table", "model"), "inverse_table"),
         float(field(d, "domain_margin", "model")),
         solver,
+        at == "base",
     )
