@@ -98,7 +98,7 @@ def test_the_base_image_table_puts_each_node_value_at_its_image() -> None:
     sites = (lat.nodes() - z).reshape(-1, 2)
     at = np.zeros_like(sites)
     table.add_to(lat, sites, at)
-    assert_allclose(at, z.reshape(-1, 2), rtol=0, atol=1e-15)
+    assert_allclose(at, z.reshape(-1, 2), rtol=0, atol=1e-13)
     plain = np.zeros_like(sites)
     table.add_to(lat, lat.nodes().reshape(-1, 2), plain)
     assert np.abs(plain - z.reshape(-1, 2)).max() > 1e-7  # not a table of the ideal nodes

@@ -519,7 +519,8 @@ def base_image_table(lattice: Lattice, z: FloatArray, info: dict[str, Any]) -> P
     sites = np.ascontiguousarray((lattice.nodes() - z).reshape(-1, 2))
     target = z.reshape(-1, 2)
     values = z.copy()
-    limit = 1e-15 * (1.0 + float(np.max(np.abs(z))))
+    # 1e-13 mm: 200× below the forward's fixed-point tolerance on a plate.
+    limit = 1e-13 * (1.0 + float(np.max(np.abs(z))))
     table = PatchTable(1, idx_x, idx_y, _bicubic(values), info)
     for _ in range(BASE_IMAGE_STEPS):
         at = np.zeros_like(sites)
