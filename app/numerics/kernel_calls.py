@@ -294,11 +294,13 @@ def patch_fixed_point(
     domain_tol: float,
     tol: float,
     maxit: int,
+    lead: bool = False,
 ) -> tuple[FloatArray, BoolArray, BoolArray]:
-    """x = base + T(x) from ``base`` (the base map's image): a Newton step, accepted
-    when its a-priori error bound from ``curvature`` (an upper bound of ‖T″‖) is within
-    ``tol``, else fixed-point steps until the error bound from ``contraction`` (of ‖T′‖;
-    both in :mod:`.models.residual`) is.
+    """x = base + T(x) from ``base`` (the base map's image): a Newton step (from
+    base + T(base) with ``lead``), accepted when its a-priori error bound from
+    ``curvature`` (an upper bound of ‖T″‖) is within ``tol``, else fixed-point steps
+    until the error bound from ``contraction`` (of ‖T′‖; both in
+    :mod:`.models.residual`) is.
 
     Returns x, the mask of solutions outside ``rect`` widened by ``domain_tol``, and
     the mask of points whose step is still above ``tol`` after ``maxit`` steps (those
@@ -322,6 +324,7 @@ def patch_fixed_point(
         domain_tol,
         tol,
         maxit,
+        bool(lead),
         out,
         ood,
         bad,

@@ -114,7 +114,7 @@ SIGNATURES = {
     "radial_newton": types.void(_R2, _R2, _R1, _f, _f, _i, _W2, _WB1),
     "patch_add": types.void(_R2, _R1, _R1, _R1, _f, _R3, _W2),
     "patch_fixed_point": types.void(
-        _R2, _R1, _R1, _R1, _f, _R3, _f, _f, _R1, _f, _f, _i, _W2, _WB1, _WB1
+        _R2, _R1, _R1, _R1, _f, _R3, _f, _f, _R1, _f, _f, _i, types.boolean, _W2, _WB1, _WB1
     ),
     "uncertainty_at": types.void(_R2, _R2, _R1, _R3, _R1, _W2),
 }

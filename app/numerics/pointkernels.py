@@ -410,24 +410,27 @@ def patch_fixed_point(
     tol,
     ftol,
     maxit,
+    lead,
     out,
     ood,
     bad,
 ):  # pragma: no cover - compiled
-    """Solve x = base + T(x): one Newton step from x = base, then fixed-point steps.
+    """Solve x = base + T(x): one Newton step from x = base (with ``lead``, from the
+    first fixed-point step b + T(b)), then fixed-point steps.
 
     ``lip`` bounds ‖T′‖ and ``curv`` ‖T″‖ inside the table (``contraction_bound``,
-    ``curvature_bound`` in :mod:`..models.residual`). The Newton step Δ from b is
-    accepted at once when its a-priori error bound (M/2)/(1 − L)·((1 + L)|Δ|/(1 − L))²
+    ``curvature_bound`` in :mod:`..models.residual`). The Newton step from x₀ is
+    accepted at once when its a-priori error bound (M/2)/(1 − L)³·|r|², r = b + T(x₀) − x₀,
     is within ``ftol`` (mm) — a calibration whose residual map is small, as on a lens
-    model — and otherwise checked by fixed-point steps: a step s leaves an error of at
-    most s·L/(1 − L) (Banach), usually within ``ftol`` after the first; outside the
-    table or for L ≥ 1/2 the step itself must be. Where M is finite, L is the point's
-    own: ‖T′(b)‖ + M·R on the ball of radius R = 2 max(|T(b)|, |Δ|)/(1 − L) about b, which
-    holds the iterates and the solution (inside the table; the table-wide L is ~30×
-    larger on a film scanner's map, and its stop took a third step). ``bad`` where no
-    step met it within ``maxit`` (those rows are NaN); ``ood`` where the solution leaves
-    ``rect`` widened by ``tol``.
+    model; with ``lead`` (a map too large for that at x₀ = b) r is the first step's
+    change, ~L|T(b)|, and the bound holds too — and otherwise checked by fixed-point
+    steps: a step s leaves an error of at most s·L/(1 − L) (Banach), usually within
+    ``ftol`` after the first; outside the table or for L ≥ 1/2 the step itself must be.
+    Where M is finite, L is the point's own: ‖T′(x₀)‖ + M·R on the ball of radius
+    R = 2|r|/(1 − L) about x₀, which holds the iterates and the solution (inside the
+    table; the table-wide L is ~30× larger on a film scanner's map, and its stop took a
+    third step). ``bad`` where no step met it within ``maxit`` (those rows are NaN);
+    ``ood`` where the solution leaves ``rect`` widened by ``tol``.
 
     Passes over a block, not one point at a time: each point's steps form one long
     chain of dependent loads and divisions, and independent points in a pass let the
@@ -439,8 +442,9 @@ def patch_fixed_point(
     y0 = rect[2] - tol
     y1 = rect[3] + tol
     q = lip / (1.0 - lip) if lip < 0.5 else 1.0
-    # |x1 − x*| ≤ newton · |Δ|² (Kantorovich, with |x* − b| ≤ (1 + L)|Δ|/(1 − L))
-    newton = 0.5 * curv / (1.0 - lip) * ((1.0 + lip) / (1.0 - lip)) ** 2 if lip < 0.5 else np.inf
+    # |x1 − x*| ≤ newton · |r|² (Kantorovich, with |x* − x₀| ≤ |r|/(1 − L), r the
+    # residual b + T(x₀) − x₀ at the start)
+    newton = 0.5 * curv / (1.0 - lip) ** 3 if lip < 0.5 else np.inf
     last_x = idx_x[idx_x.shape[0] - 1]
     last_y = idx_y[idx_y.shape[0] - 1]
     bf = base.reshape(2 * base.shape[0])
@@ -454,13 +458,26 @@ def patch_fixed_point(
     while 0 <= blk < n_blk:
         lo = blk * BLOCK
         m = min(BLOCK, n_pts - lo)
-        # Newton from x = b: b + (I − T′(b))⁻¹ T(b) inside the table (its edge cells
-        # extrapolate) where I − T′ is near the identity; else x = b, the plain start.
+        # Newton from x₀ (b, or with ``lead`` b + T(b)): x₀ + (I − T′(x₀))⁻¹ r,
+        # r = b + T(x₀) − x₀, inside the table (its edge cells extrapolate) where I − T′
+        # is near the identity; else x₀, the plain start.
+        if lead:  # the first step, in a pass of its own (independent points)
+            for i in range(m):
+                bx = bf[2 * (lo + i)]
+                by = bf[2 * (lo + i) + 1]
+                cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, bx, by)
+                dx, dy = _patch_eval(coef[cy, cx], s, t)
+                xs[i] = bx + dx
+                ys[i] = by + dy
         for i in range(m):
             bx = bf[2 * (lo + i)]
             by = bf[2 * (lo + i) + 1]
-            cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, bx, by)
+            ax = xs[i] if lead else bx
+            ay = ys[i] if lead else by
+            cx, cy, s, t = _patch_cell(lat, idx_x, idx_y, k, ax, ay)
             vx, vy, xs_, xt_, ys_, yt_ = _patch_eval_grad(coef[cy, cx], s, t)
+            rx = bx + vx - ax
+            ry = by + vy - ay
             sx = lat[2]
             sy = lat[3]
             if k != 1.0:  # unit cells (every spline) need no division
@@ -473,27 +490,27 @@ def patch_fixed_point(
             det = ja * jd - jb * jc
             inside = _in_cell(s, t)
             w = 1.0 / det if inside & (det > 0.25) else 0.0  # a select, not a branch
-            x = bx + (jd * vx - jb * vy) * w
-            y = by + (ja * vy - jc * vx) * w
+            x = ax + (jd * rx - jb * ry) * w
+            y = ay + (ja * ry - jc * rx) * w
             xs[i] = x
             ys[i] = y
             fx = (x - lat[0]) * lat[2]
             fy = (y - lat[1]) * lat[3]
             still = (fx >= 0.0) & (fx <= last_x) & (fy >= 0.0) & (fy <= last_y)
-            step2 = (x - bx) * (x - bx) + (y - by) * (y - by)
-            done[i] = (w != 0.0) & still & (newton * step2 <= ftol)
+            r2 = rx * rx + ry * ry
+            done[i] = (w != 0.0) & still & (newton * r2 <= ftol)
             qs[i] = q
             if not done[i] and curv < np.inf:
-                # The point's own contraction bound on the ball about b (in the table).
-                radius = 2.0 * np.sqrt(max(step2, vx * vx + vy * vy)) / (1.0 - min(lip, 0.5))
+                # The point's own contraction bound on the ball about x₀ (in the table).
+                radius = 2.0 * np.sqrt(r2) / (1.0 - min(lip, 0.5))
                 tx = xs_ * sx
                 ty = yt_ * sy
                 local = np.sqrt(tx * tx + jb * jb + jc * jc + ty * ty) + curv * radius
-                gx = (bx - lat[0]) * lat[2]
-                gy = (by - lat[1]) * lat[3]
-                rx = radius * lat[2]
-                ry = radius * lat[3]
-                inner = (gx >= rx) & (gx <= last_x - rx) & (gy >= ry) & (gy <= last_y - ry)
+                gx = (ax - lat[0]) * lat[2]
+                gy = (ay - lat[1]) * lat[3]
+                rx_ = radius * lat[2]
+                ry_ = radius * lat[3]
+                inner = (gx >= rx_) & (gx <= last_x - rx_) & (gy >= ry_) & (gy <= last_y - ry_)
                 if inner & (local < lip):
                     qs[i] = local / (1.0 - local)
         # The first fixed-point step: it checks Newton's and usually finishes it.

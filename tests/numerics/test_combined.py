@@ -68,6 +68,7 @@ def test_the_spline_forward_reads_its_table_at_the_base_image(base: str) -> None
         step = np.zeros_like(ref)
         model.forward_table.add_to(lat, ref, step)
         ref = xy - step
+    assert model._lead  # a film scanner's µm map: a plain step before Newton's
     b_kernel, bad = model._base_image_of(np.ascontiguousarray(xy))
     assert not bad.any()
     assert np.abs(b_kernel - ref).max() <= model._fixed_point_tol
@@ -114,6 +115,7 @@ def test_a_small_residual_map_is_inverted_by_the_newton_step_alone() -> None:
     model = fit_combined(
         node_data(sim), 3, "legendre", 1, "lsq", base="radial", interpolant="spline"
     )
+    assert not model._lead  # Newton's step from x is accepted alone
     xy = points_on_plate(plate, 5000, seed=8)
     uv = model.inverse(xy, exact=True).points
     b = model.forward_base(uv)

@@ -90,6 +90,7 @@ class CombinedModel(CalibrationModel):
     _orient: float = field(init=False, repr=False)
     _patches: PatchTable | None = field(init=False, repr=False)
     _negated: PatchTable | None = field(init=False, repr=False)
+    _lead: bool = field(init=False, repr=False)
     _contraction: float = field(init=False, repr=False)
     _curvature: float = field(init=False, repr=False)
 
@@ -119,6 +120,20 @@ class CombinedModel(CalibrationModel):
         if patches is not None and not isinstance(table, ResidualTable):
             curv = curvature_bound(patches, self.lattice)
         object.__setattr__(self, "_curvature", curv)
+        object.__setattr__(self, "_lead", self._leads_with_a_step())
+
+    def _leads_with_a_step(self) -> bool:
+        """Whether the exact inverse's fixed point starts with a plain step: where the
+        table's typical value |S| is too large for the Newton step's a-priori bound at
+        x (a film scanner's µm map), a step first leaves a residual ~‖S′‖|S| for which
+        it holds, and saves the checking evaluation; a lens model's sub-µm map needs
+        no step first."""
+        lip, curv = self._contraction, self._curvature
+        if self._negated is None or lip >= 0.5 or not math.isfinite(curv):
+            return False
+        c = self._negated.coef
+        typical2 = float(np.mean(c[..., 0] ** 2 + c[..., 16] ** 2))  # at the cells' corners
+        return 0.5 * curv / (1.0 - lip) ** 3 * typical2 > self._fixed_point_tol
 
     @property
     def is_1986(self) -> bool:
@@ -219,6 +234,7 @@ class CombinedModel(CalibrationModel):
             domain_tol=self._dom_tol,
             tol=self._fixed_point_tol,
             maxit=FIXED_POINT_MAXIT,
+            lead=self._lead,
         )
         return b, bad
 
