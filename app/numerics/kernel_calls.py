@@ -243,11 +243,14 @@ def radial_newton(
     orient: float,
     tol: float,
     maxit: int,
+    out: FloatArray | None = None,
 ) -> tuple[FloatArray, BoolArray]:
     """Inputs u with R(u) = targets by Newton from ``start``, and the failure mask
-    (those rows are NaN)."""
+    (those rows are NaN). ``out`` may be ``start`` itself (each point reads its start
+    before it writes its answer): no new array of 10⁶ points to fault in."""
     n = targets.shape[0]
-    out, bad = np.empty_like(targets), _flags(n)
+    out = np.empty_like(targets) if out is None else out
+    bad = _flags(n)
     kernels.run(
         "radial_newton",
         0,

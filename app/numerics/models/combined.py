@@ -57,9 +57,10 @@ def base_of_dict(d: dict[str, Any]) -> BaseMap:
 def solve_base(
     base: BaseMap, targets: FloatArray, start: FloatArray, orient: float
 ) -> tuple[FloatArray, BoolArray]:
-    """Inputs u with base(u) = targets, by Newton from ``start``."""
+    """Inputs u with base(u) = targets, by Newton from ``start`` (which the radial
+    solve overwrites with them: callers pass a start of their own)."""
     if isinstance(base, RadialMap):
-        return base.solve(targets, start, orient)
+        return base.solve(targets, start, orient, out=start)
     return newton_poly(base, targets, start, orient)
 
 

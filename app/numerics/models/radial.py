@@ -144,11 +144,22 @@ class RadialMap:
         return max(NEWTON_TOL, 8.0 * np.finfo(np.float64).eps * largest)
 
     def solve(
-        self, targets: FloatArray, start: FloatArray, orient: float
+        self,
+        targets: FloatArray,
+        start: FloatArray,
+        orient: float,
+        out: FloatArray | None = None,
     ) -> tuple[FloatArray, BoolArray]:
-        """Inputs u with R(u) = targets, by Newton from ``start``; flags failures."""
+        """Inputs u with R(u) = targets, by Newton from ``start`` (``out`` may be it);
+        flags failures."""
         return kernel_calls.radial_newton(
-            targets, start, self, orient=orient, tol=self.newton_tolerance(), maxit=NEWTON_MAXIT
+            targets,
+            start,
+            self,
+            orient=orient,
+            tol=self.newton_tolerance(),
+            maxit=NEWTON_MAXIT,
+            out=out,
         )
 
     def to_dict(self) -> dict[str, Any]:
