@@ -180,18 +180,25 @@ class CombinedModel(CalibrationModel):
                 maxit=FIXED_POINT_MAXIT,
             )
         else:
-            out, ood, bad = kernel_calls.patch_fixed_point(
-                self.forward_base(pts),
-                self._patches,
-                self.lattice,
-                contraction=self._contraction,
-                curvature=self._curvature,
-                rect=self._rect,
-                domain_tol=self._dom_tol,
-                tol=self._fixed_point_tol,
-                maxit=FIXED_POINT_MAXIT,
-            )
+            out, ood, bad = self._fixed_point(self.forward_base(pts), self._patches)
         return TransformResult(out, ood, bad)
+
+    def _fixed_point(
+        self, base: FloatArray, table: PatchTable, lead: bool = False
+    ) -> tuple[FloatArray, BoolArray, BoolArray]:
+        """x = base + T(x) on a patch table with this model's bounds and tolerance."""
+        return kernel_calls.patch_fixed_point(
+            base,
+            table,
+            self.lattice,
+            contraction=self._contraction,
+            curvature=self._curvature,
+            rect=self._rect,
+            domain_tol=self._dom_tol,
+            tol=self._fixed_point_tol,
+            maxit=FIXED_POINT_MAXIT,
+            lead=lead,
+        )
 
     def _inverse_fit(self, pts: FloatArray) -> TransformResult:
         out = self.inverse_base(pts)
@@ -225,18 +232,7 @@ class CombinedModel(CalibrationModel):
         b = pts + (−S)(b), the forward kernel's fixed point on the negated table."""
         negated = self._negated
         assert negated is not None
-        b, _, bad = kernel_calls.patch_fixed_point(
-            pts,
-            negated,
-            self.lattice,
-            contraction=self._contraction,
-            curvature=self._curvature,
-            rect=self._rect,
-            domain_tol=self._dom_tol,
-            tol=self._fixed_point_tol,
-            maxit=FIXED_POINT_MAXIT,
-            lead=self._lead,
-        )
+        b, _, bad = self._fixed_point(pts, negated, self._lead)
         return b, bad
 
     @property
