@@ -276,7 +276,8 @@ def _tie_break(
                 check["map_alternative_of"] = rows[alternatives[i]]["label"]
             rows[i]["repetition_check"] = check
         lowest = min(sq, key=lambda i: (float(np.mean(sq[i])), i))
-        return _simplest(rows, [i for i in sq if _within_se(sq[i] - sq[lowest])])
+        scale = float(np.mean(sq[lowest]))
+        return _simplest(rows, [i for i in sq if _within_se(sq[i] - sq[lowest], scale)])
 
     return by_repetitions
 
@@ -319,11 +320,19 @@ def _disputed(errors: dict[int, FloatArray], common: BoolArray) -> BoolArray:
     return out
 
 
-def _within_se(d: FloatArray) -> bool:
-    """The mean paired difference is within its standard error (0 for itself)."""
+#: Relative size of a mean squared error below which two candidates' figures differ by
+#: rounding only (the same transform in another basis): a tie whatever the standard error.
+ROUNDING = 1e-9
+
+
+def _within_se(d: FloatArray, scale: float) -> bool:
+    """The mean paired difference of squared errors is within its standard error, or
+    within rounding of the mean squared error ``scale`` it is a difference of (0 for
+    itself): a standard error of rounding noise would make equals tie at random."""
     if not np.isfinite(d).all() or d.size < 2:
         return False
-    return float(d.mean()) <= float(d.std(ddof=1)) / math.sqrt(d.size)
+    mean = float(d.mean())
+    return mean <= float(d.std(ddof=1)) / math.sqrt(d.size) or mean <= ROUNDING * scale
 
 
 def _best(
@@ -337,7 +346,7 @@ def _best(
     tied = []
     for i in ok:
         d = cvs[i].squared_forward - best_sq  # type: ignore[union-attr]
-        tie = i == lowest or _within_se(d)
+        tie = i == lowest or _within_se(d, float(np.mean(best_sq)))
         rows[i]["tied_with_best"] = bool(tie)
         if tie:
             tied.append(i)

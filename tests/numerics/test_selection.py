@@ -11,7 +11,7 @@ from app.numerics.errors import ParameterError
 from app.numerics.fit import fit, fit_model
 from app.numerics.params import FitParams
 from app.numerics.plate import Measurement, Plate
-from app.numerics.selection import selection_table
+from app.numerics.selection import _within_se, selection_table
 from app.numerics.simulate import Bump, SimulatedDevice, simulate_plate
 
 from .conftest import node_data, points_on_plate
@@ -125,6 +125,20 @@ def test_selection_is_deterministic(bump_device) -> None:
         for _ in range(4)
     }
     assert picks == {"monomial"}  # the first listed among equals
+
+
+def test_differences_at_rounding_level_are_ties() -> None:
+    """Paired differences of squared errors that are rounding noise (the same transform
+    in another basis) tie, however small their own scatter; real ones are judged by
+    their standard error."""
+    rng = np.random.default_rng(1)
+    rounding = 1e-15 + rng.normal(0.0, 1e-17, 400)  # mean 50 standard errors above 0
+    assert _within_se(rounding, 1.0)
+    assert not _within_se(rounding, 1e-7)  # not rounding of a figure that small
+    real = 0.02 + rng.normal(0.0, 0.1, 400)  # 4 standard errors
+    assert not _within_se(real, 1.0)
+    assert _within_se(np.tile([-0.1, 0.1], 200) + 0.004, 1.0)  # 0.8 standard errors
+    assert not _within_se(np.array([0.0, np.inf]), 1.0)
 
 
 def test_auto_fits_the_selected_method(bump_device) -> None:
