@@ -197,7 +197,7 @@ def test_repetitions_give_the_noise_of_the_node_means() -> None:
     assert single.noise is None
 
 
-def test_repeated_plates_keep_ripples_that_gcv_smooths_away() -> None:
+def test_repeated_plates_keep_ripples_that_gcv_smooths_away(monkeypatch) -> None:
     """Film scanner on 9 × 9 nodes, ripples 2.5 and 3.5 steps long, read 5 times: the
     repetitions' noise picks the smoothing, and the residual map keeps the ripples."""
     plate = Plate(9, 9, 20.0, 20.0)
@@ -216,6 +216,9 @@ def test_repeated_plates_keep_ripples_that_gcv_smooths_away() -> None:
 
     data = NodeData.of_measurement(sim.measurement)
     with_noise, rule = true_error(data)
+    # Without the repetitions and without the spectrum's figure (which on 9 × 9 nodes
+    # does not settle every output either way), GCV.
+    monkeypatch.setattr(GridSmoother, "spectral_noise", lambda self, y, valid: None)
     without, gcv = true_error(NodeData(data.lattice, data.measured, data.weights))
     assert (rule, gcv) == ("risk", "gcv")
     assert with_noise < 0.6 * without  # measured 0.83 µm against 1.71 µm

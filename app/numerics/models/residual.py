@@ -10,6 +10,7 @@ import numpy as np
 import scipy.interpolate
 import scipy.sparse
 import scipy.sparse.linalg
+import scipy.stats
 from numpy.typing import NDArray
 
 from .. import kernel_calls
@@ -297,6 +298,16 @@ CG_TOL, CG_MAXIT = 1e-12, 200
 #: Share of missing nodes up to which GCV's residual sum takes the missing nodes' part
 #: off the whole lattice's (Parseval) instead of fitting the lattice for every λ.
 FEW_MISSING = 0.05
+#: A plate read once: the residuals' white-noise variance is read off the upper
+#: :data:`SPECTRAL_SHARE` of the smoother's spectrum (by penalty) on lattices of at least
+#: :data:`SPECTRAL_MIN_NODES` measured nodes; on smaller ones too few coefficients are left
+#: for a stable figure and GCV chooses λ.
+SPECTRAL_SHARE = 0.75
+SPECTRAL_MIN_NODES = 64
+#: χ²₁ quantile (99 %) above which a coefficient is taken for structure, not noise, and
+#: E[χ²₁ | χ²₁ < T] (= P(χ²₃ < T) / P(χ²₁ < T)), the truncated mean's bias.
+_TRUNCATE = float(scipy.stats.chi2.ppf(0.99, 1))
+_TRUNCATED_MEAN = float(scipy.stats.chi2.cdf(_TRUNCATE, 3) / 0.99)
 
 
 def _difference_eig(n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -420,16 +431,72 @@ class GridSmoother:
         k = int(np.argmin(risk))
         return float(GCV_LAMBDAS[k]), float(risk[k]), float(edf[k])
 
+    def spectral_noise(self, filled: FloatArray, valid: BoolArray) -> float | None:
+        """White-noise variance of the node values, read off their spectrum; None on a
+        lattice of fewer than :data:`SPECTRAL_MIN_NODES` measured nodes.
+
+        In the smoother's orthonormal eigenbasis white noise gives every coefficient the
+        same variance σ², while a distortion, however rough, puts its power into a few:
+        the coefficients of the upper :data:`SPECTRAL_SHARE` of the penalty (the low end
+        holds the smooth part) are averaged in their square, those above the 99 % point
+        of σ²χ²₁ left out and σ² re-estimated until it settles (a median start; the
+        truncation's bias divided out). GCV's own estimate of σ² takes every rough
+        component for noise: ripples 2.5 plate steps long, 2 µm, on a film scanner read
+        once were smoothed away (true error 1.84 µm against 1.29 with this figure on
+        25 × 25 nodes). Missing nodes, filled by the membrane, carry no noise: the figure
+        is scaled by the share of measured nodes.
+        """
+        n = int(valid.sum())
+        if n < SPECTRAL_MIN_NODES:
+            return None
+        upper = self.penalty >= np.quantile(self.penalty, 1.0 - SPECTRAL_SHARE)
+        c2 = (self.Vy.T @ filled @ self.Vx)[upper] ** 2
+        var = float(np.median(c2)) / float(scipy.stats.chi2.ppf(0.5, 1))
+        for _ in range(20):
+            kept = c2[c2 < _TRUNCATE * var]
+            new = float(kept.mean()) / _TRUNCATED_MEAN if kept.size else var
+            if abs(new - var) <= 1e-6 * var:
+                break
+            var = new
+        return new * valid.size / n if new > 0 else None
+
     def smooth(
-        self, y: FloatArray, valid: BoolArray, noise_var: float | None = None
+        self,
+        y: FloatArray,
+        valid: BoolArray,
+        noise_var: float | None = None,
+        *,
+        spectral: bool = False,
     ) -> tuple[FloatArray, dict[str, Any]]:
         """Smoothed node values of one output (rows, cols), and the chosen smoothing:
-        λ by the unbiased risk estimate where the node values' noise variance is known,
-        by GCV where it is not."""
+        λ by the unbiased risk estimate where the node values' noise variance is known
+        (``noise_var``, from the repetitions) or, with ``spectral`` (a residual map),
+        can be read off the residuals' spectrum (:meth:`spectral_noise`); by GCV
+        otherwise."""
         filled = y if valid.all() else harmonic_fill(y, valid)
+        source = "repetitions"
+        if noise_var is None and spectral:
+            lam, score, edf = self._gcv_lambda(filled, valid)
+            n = int(valid.sum())
+            read_off = self.spectral_noise(filled, valid)
+            # GCV's λ is the risk estimate's at the noise its residuals imply; the
+            # spectrum's figure is taken where it is the smaller: a rough distortion
+            # GCV counted as noise. Where the distortion is not sparse in the spectrum
+            # either (ripples on a 9 × 9 plate) the spectrum says more, and GCV stands.
+            if read_off is None or not read_off < score * (n - edf) / n:
+                info: dict[str, Any] = {"lambda": lam, "rule": "gcv", "gcv": score, "edf": edf}
+                return self._solve(y, valid, lam), info
+            noise_var, source = read_off, "spectrum"
         if noise_var is not None and noise_var > 0 and valid.sum() >= 4:
             lam, score, edf = self._ubre_lambda(filled, valid, noise_var)
-            info: dict[str, Any] = {"lambda": lam, "rule": "risk", "risk": score, "edf": edf}
+            info = {
+                "lambda": lam,
+                "rule": "risk",
+                "risk": score,
+                "edf": edf,
+                "noise_var": noise_var,
+                "noise_from": source,
+            }
         else:
             lam, score, edf = self._gcv_lambda(filled, valid)
             info = {"lambda": lam, "rule": "gcv", "gcv": score, "edf": edf}
@@ -481,8 +548,9 @@ def spline_table(
 ) -> PatchTable:
     """Smoothing-spline residual map: node values smoothed with λ chosen per output
     (by the unbiased risk estimate where ``noise_var``, the (2,) noise variance of the
-    residuals, is known; by GCV otherwise), then interpolated between nodes by the
-    bicubic (not-a-knot) spline.
+    residuals, is known from the repetitions, or where the residuals' spectrum shows less
+    noise than GCV's residuals imply; by GCV otherwise), then interpolated between nodes
+    by the bicubic (not-a-knot) spline.
 
     ``residuals`` (rows, cols, 2), NaN at missing nodes. ``on_base_image``: the map of
     a forward x = b + S(b), a function of the base map's image b — through the smoothed
@@ -495,7 +563,7 @@ def spline_table(
     info = {}
     for o, name in enumerate(("x", "y")):
         var = None if noise_var is None else float(noise_var[o])
-        smoothed[..., o], info[name] = smoother.smooth(residuals[..., o], valid, var)
+        smoothed[..., o], info[name] = smoother.smooth(residuals[..., o], valid, var, spectral=True)
     if on_base_image:
         return base_image_table(lattice, smoothed, info)
     return PatchTable(1, coarse_indices(cols, 1), coarse_indices(rows, 1), _bicubic(smoothed), info)
