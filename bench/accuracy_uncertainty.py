@@ -39,6 +39,7 @@ CASES = [
     ("measuring table", Plate(9, 11, 15.0, 15.0), 3, {"method": "poly", "degree": 1}),
     ("measuring table", Plate(9, 11, 15.0, 15.0), 3, {"method": "poly", "degree": 2}),
     ("measuring table", Plate(9, 11, 15.0, 15.0), 1, {"method": "poly", "degree": 1}),
+    ("measuring table, 2 µm bowl", Plate(9, 11, 15.0, 15.0), 3, {"method": "poly", "degree": 1}),
     ("lens brown-barrel", camera_plate(5, 7), 1, {"method": "auto"}),
     ("lens brown-barrel", camera_plate(5, 7), 5, {"method": "radial"}),
     ("lens brown-wide", camera_plate(9, 13), 1, {"method": "radial"}),
@@ -55,6 +56,8 @@ def device(name: str, plate: Plate) -> SimulatedDevice:
         return SimulatedDevice.camera_lens(name.split()[1], plate)
     if name == "measuring table":
         return SimulatedDevice.measuring_table(plate)
+    if name.startswith("measuring table, 2 µm bowl"):  # no lead-screw ripple, a larger k1
+        return SimulatedDevice.measuring_table(plate).replace(ripples=(), k1_um=2.0)
     return SimulatedDevice.film_scanner(plate)
 
 

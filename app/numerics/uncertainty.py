@@ -25,7 +25,11 @@ device. Per output coordinate c and plate node i,
   plate-wide excess of the held-out residuals over the noise (E e_cv² = σ² +
   Var(prediction) + bias², so mean e_cv² − σ²(1 + mean h)), counted only beyond its own
   standard error; the second catches an error that varies faster than the plate step,
-  which no smoothing keeps. For a bilinear residual map through every node (combined,
+  which no smoothing keeps. For a polynomial calibration also the misfit the polynomial
+  two degrees higher sees (the mean square of their difference at the nodes less its
+  noise kσ²/n, beyond its standard error σ²√(2k)/n: k extra terms resolve a misfit they
+  can follow √(n/k) times finer than the held-out residuals, whose noise fills all n
+  nodes). For a bilinear residual map through every node (combined,
   k = 1) at most its error between the nodes estimated a posteriori (its difference from
   the bicubic spline through the same values): held-out nodes judge such a map across a
   gap of two steps, it is used across one, and the gap overstated its error 2×. For any
@@ -73,7 +77,7 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from . import kernel_calls
-from .bases import vander2d
+from .bases import n_terms, vander2d
 from .crossval import (
     MIN_REPETITIONS,
     CrossValidation,
@@ -421,7 +425,7 @@ def uncertainty_of(
     ``held_readings``: :func:`held_out_reading_error2` of a residual map that does not
     reach every node bilinearly (a spline, a coarser table, interpolation) on a plate
     read often enough; it bounds the model error held-out nodes show."""
-    U, X, _, rows, cols = data.flat()
+    U, X, w, rows, cols = data.flat()
     fit_fwd = X - model.forward(U).points
     fit_inv = U - model.inverse(X).points
     h_fwd, h_inv = _leverages(model, data, params, (fit_fwd, fit_inv), cv)
@@ -429,6 +433,15 @@ def uncertainty_of(
         noise_u, noise_source = _residual_noise(fit_inv, h_inv, noise_u, noise_source)
     # Device-unit noise in plate mm: through the affine part of the forward map.
     noise_x = (device_scale(data) ** 2) @ noise_u
+    # A polynomial's model error as the polynomial two degrees higher sees it.
+    nested = (
+        [None, None]
+        if params.method != "poly"
+        else [
+            _nested_excess(U, X, w, params.degree, noise_x),
+            _nested_excess(X, U, w, params.degree, noise_u),
+        ]
+    )
     maps: list[UncertaintyMap] = []
     info: dict[str, Any] = {}
     for k, (name, noise, h, cv_res) in enumerate(
@@ -450,6 +463,9 @@ def uncertainty_of(
         # A held-out residual's noise: the reading's and the prediction's, σ²(1 + h).
         held_var = noise[None, :] * (1.0 + h)
         bias2 = np.maximum(_systematic(cv_res, data, rows, cols, held_var), excess[None, :])
+        seen = nested[k]
+        if seen is not None:
+            bias2 = np.maximum(bias2, seen[None, :])
         between = _between_nodes(model, name)
         if between is not None:
             # A residual map through every node: held-out nodes judge it across a gap
@@ -476,6 +492,43 @@ def uncertainty_of(
         }
     info["noise_source"] = noise_source
     return Uncertainty(maps[0], maps[1], info)
+
+
+#: A polynomial calibration's model error is also measured against the polynomial this
+#: many degrees higher (nested), where the plate supports it with room to spare.
+NESTED_EXTRA_DEGREES = 2
+NESTED_MAX_DEGREE = 7
+
+
+def _nested_excess(
+    inputs: FloatArray, outputs: FloatArray, w: FloatArray, degree: int, noise: FloatArray
+) -> FloatArray | None:
+    """(2,) the squared model error of a polynomial calibration that a polynomial
+    :data:`NESTED_EXTRA_DEGREES` higher sees: the mean square of their difference at
+    the nodes less its noise, counted beyond its standard error; None where the plate
+    does not support that degree (at most half its nodes in terms).
+
+    The difference of two nested weighted least-squares fits is the projection of the
+    node values onto the k extra terms: without a model error its sum of squares is
+    σ²χ²_k, mean kσ²/n, standard error σ²√(2k)/n — against σ²√2/√n for the held-out
+    residuals' mean square, whose noise fills all n nodes. A misfit below the noise of a
+    node mean that the richer polynomial follows (a measuring table's 0.15 µm bowl under
+    0.58 µm noise on 99 nodes) is thus resolved where the plate-wide excess is not;
+    whatever the richer polynomial cannot follow either, the other views must find."""
+    n = inputs.shape[0]
+    ref = min(degree + NESTED_EXTRA_DEGREES, NESTED_MAX_DEGREE)
+    if ref <= degree or 2 * n_terms(ref) > n:
+        return None
+    s, t = Window.of(inputs).normalise(inputs)
+    sw = np.sqrt(w)[:, None]
+    q, _ = np.linalg.qr(vander2d(s, t, ref, "legendre") * sw)
+    p = n_terms(degree)
+    # Legendre terms in graded order: the first p columns span the calibration's degree.
+    extra = q[:, p:].T @ (outputs * sw)  # (k, 2): the projection onto the extra terms
+    k = q.shape[1] - p
+    mean_sq = np.sum(extra**2, axis=0) / n
+    se = noise * math.sqrt(2.0 * k) / n
+    return np.asarray(np.maximum(0.0, mean_sq - noise * k / n - se))
 
 
 def bilinear_through_every_node(model: CalibrationModel) -> bool:

@@ -485,3 +485,58 @@ def test_no_bound_from_held_out_readings_where_a_group_cannot_be_fitted() -> Non
     data = NodeData.of_measurement(m)
     assert unc.held_out_reading_error2(m, data, params, np.array([1e-6, 1e-6])) is None
     assert fit(m, FitParams(**params.to_dict())).model.uncertainty is not None
+
+
+def test_a_richer_polynomial_measures_a_misfit_below_the_noise() -> None:
+    """The nested view: the mean square of the difference between the calibration's
+    weighted least squares and the one two degrees higher (fitted here independently, in
+    monomials), less its noise kσ²/n and its standard error σ²√(2k)/n."""
+    rng = np.random.default_rng(12)
+    inputs = rng.uniform(-40.0, 60.0, (99, 2))
+    outputs = np.column_stack(
+        [0.01 * inputs[:, 0] ** 2 + rng.normal(0, 0.5, 99), inputs[:, 1] + rng.normal(0, 0.5, 99)]
+    )
+    w = rng.uniform(0.5, 1.5, 99)
+    noise = np.array([0.25, 0.25])
+    got = unc._nested_excess(inputs, outputs, w, 1, noise)
+
+    def fitted(degree: int) -> np.ndarray:
+        c = (inputs - inputs.mean(axis=0)) / 50.0
+        V = np.column_stack(
+            [c[:, 0] ** a * c[:, 1] ** b for a in range(degree + 1) for b in range(degree + 1 - a)]
+        )
+        coef, *_ = np.linalg.lstsq(V * np.sqrt(w)[:, None], outputs * np.sqrt(w)[:, None])
+        return V @ coef
+
+    k = 10 - 3
+    mean_sq = np.mean(w[:, None] * (fitted(3) - fitted(1)) ** 2, axis=0)
+    expected = np.maximum(0.0, mean_sq - noise * k / 99 - noise * np.sqrt(2 * k) / 99)
+    np.testing.assert_allclose(got, expected, rtol=1e-9)
+    assert got[0] > 1.0 and got[1] == 0.0  # the bowl in x; y is linear
+    # Degree 7 has no richer reference, nor a plate with too few nodes for one.
+    assert unc._nested_excess(inputs, outputs, w, 7, noise) is None
+    assert unc._nested_excess(inputs[:19], outputs[:19], w[:19], 1, noise) is None
+
+
+def test_a_bowl_below_the_noise_is_in_the_uncertainty_of_a_plane(monkeypatch) -> None:
+    """A measuring table with a 2 µm radial bowl, fitted by poly 1 on 9 × 11 nodes read
+    three times (0.58 µm noise of a node mean): with the nested view the stated
+    uncertainty is honest (RMS of error / uncertainty 0.94 measured); without it, the
+    held-out views alone under-state the error ~2× (1.86)."""
+    plate = Plate(9, 11, 15.0, 15.0)
+    device = SimulatedDevice.measuring_table(plate).replace(ripples=(), k1_um=2.0)
+    sim = simulate_plate(plate, device, repetitions=3, noise_um=1.0, seed=7)
+    xy = points_on_plate(plate, 20_000, seed=3)
+    uv = device.distort(xy)
+
+    def ratio() -> tuple[float, float]:
+        res = fit(sim.measurement, FitParams(method="poly", degree=1)).model.forward(
+            uv, uncertainty=True
+        )
+        z = (res.points - xy) / res.uncertainty
+        return float(np.sqrt(np.mean(z**2))), float(np.mean(np.all(np.abs(z) <= 2.5, axis=1)))
+
+    rms, within = ratio()
+    assert 0.6 <= rms <= 1.6 and within >= 0.8
+    monkeypatch.setattr(unc, "_nested_excess", lambda *args: None)
+    assert ratio()[0] > 1.6
