@@ -438,8 +438,8 @@ def uncertainty_of(
         [None, None]
         if params.method != "poly"
         else [
-            _nested_excess(U, X, w, params.degree, noise_x),
-            _nested_excess(X, U, w, params.degree, noise_u),
+            _nested_excess(U, fit_fwd, w, params.degree, noise_x),
+            _nested_excess(X, fit_inv, w, params.degree, noise_u),
         ]
     )
     maps: list[UncertaintyMap] = []
@@ -501,32 +501,41 @@ NESTED_MAX_DEGREE = 7
 
 
 def _nested_excess(
-    inputs: FloatArray, outputs: FloatArray, w: FloatArray, degree: int, noise: FloatArray
+    inputs: FloatArray, values: FloatArray, w: FloatArray, degree: int, noise: FloatArray
 ) -> FloatArray | None:
     """(2,) the squared model error of a polynomial calibration that a polynomial
     :data:`NESTED_EXTRA_DEGREES` higher sees: the mean square of their difference at
     the nodes less its noise, counted beyond its standard error; None where the plate
     does not support that degree (at most half its nodes in terms).
 
-    The difference of two nested weighted least-squares fits is the projection of the
-    node values onto the k extra terms: without a model error its sum of squares is
+    The difference of two nested weighted least-squares fits of ``values`` is their
+    projection onto the k extra terms: without a model error its sum of squares is
     σ²χ²_k, mean kσ²/n, standard error σ²√(2k)/n — against σ²√2/√n for the held-out
     residuals' mean square, whose noise fills all n nodes. A misfit below the noise of a
-    node mean that the richer polynomial follows (a measuring table's 0.15 µm bowl under
-    0.58 µm noise on 99 nodes) is thus resolved where the plate-wide excess is not;
-    whatever the richer polynomial cannot follow either, the other views must find."""
+    node mean that the richer polynomial follows (a plane on a measuring table's 2 µm
+    bowl, 0.58 µm noise of a node mean, 99 nodes) is thus resolved where the plate-wide
+    excess is not; what the richer polynomial cannot follow either, the other views must.
+    ``values`` are best the calibration's own residuals (the difference is the same, and
+    the two sums of squares it is taken from are small: from one Gram matrix, no QR)."""
     n = inputs.shape[0]
     ref = min(degree + NESTED_EXTRA_DEGREES, NESTED_MAX_DEGREE)
     if ref <= degree or 2 * n_terms(ref) > n:
         return None
     s, t = Window.of(inputs).normalise(inputs)
     sw = np.sqrt(w)[:, None]
-    q, _ = np.linalg.qr(vander2d(s, t, ref, "legendre") * sw)
-    p = n_terms(degree)
-    # Legendre terms in graded order: the first p columns span the calibration's degree.
-    extra = q[:, p:].T @ (outputs * sw)  # (k, 2): the projection onto the extra terms
-    k = q.shape[1] - p
-    mean_sq = np.sum(extra**2, axis=0) / n
+    design = vander2d(s, t, ref, "legendre") * sw
+    gram = design.T @ design
+    b = design.T @ (values * sw)
+    p = n_terms(degree)  # graded order: the first p terms span the calibration's degree
+    try:
+        richer = np.sum(b * scipy.linalg.cho_solve(scipy.linalg.cho_factor(gram), b), axis=0)
+        own = np.sum(
+            b[:p] * scipy.linalg.cho_solve(scipy.linalg.cho_factor(gram[:p, :p]), b[:p]), axis=0
+        )
+    except np.linalg.LinAlgError:
+        return None
+    k = n_terms(ref) - p
+    mean_sq = (richer - own) / n
     se = noise * math.sqrt(2.0 * k) / n
     return np.asarray(np.maximum(0.0, mean_sq - noise * k / n - se))
 
