@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 
+from . import dense
 from .bases import vander2d
 from .errors import CalibrationError
 from .lattice import NodeData
@@ -126,15 +126,13 @@ def held_out_residuals(Q: FloatArray, ew: FloatArray, folds: NDArray[np.int64]) 
         idx = np.flatnonzero(folds == f)
         QF = Q[idx]
         inner = np.eye(p) - QF.T @ QF
-        try:
-            factor = scipy.linalg.cho_factor(inner)
-        except np.linalg.LinAlgError:
-            continue
-        # A pivot near 0: the fold holds a direction no other node constrains.
-        if np.min(np.abs(np.diag(factor[0]))) ** 2 <= 1e-12:
+        factor = dense.cholesky(inner)
+        # Not positive definite, or a pivot near 0: the fold holds a direction no
+        # other node constrains.
+        if factor is None or np.min(np.abs(np.diag(factor))) ** 2 <= 1e-12:
             continue
         e = ew[idx]
-        out[idx] = e + QF @ scipy.linalg.cho_solve(factor, QF.T @ e)
+        out[idx] = e + QF @ dense.cho_solve(factor, QF.T @ e)
     return out
 
 

@@ -6,7 +6,8 @@ held-out model) keeps the plate's node positions and so may not be.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -43,11 +44,8 @@ class Lattice:
         )
 
     def nodes(self) -> FloatArray:
-        """(rows, cols, 2) ideal positions, mm."""
-        xs = self.x0 + np.arange(self.cols) * self.step_x
-        ys = self.y0 + np.arange(self.rows) * self.step_y
-        xx, yy = np.meshgrid(xs, ys)
-        return np.stack([xx, yy], axis=-1)
+        """(rows, cols, 2) ideal positions, mm (read-only: made once per lattice)."""
+        return _nodes(self)
 
     @property
     def rect(self) -> FloatArray:
@@ -104,6 +102,8 @@ class NodeData:
     measured: FloatArray
     weights: FloatArray
     noise: FloatArray | None = None
+    #: ``valid`` and ``flat()``, made once: a fit reads them a dozen times or more.
+    _derived: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def of_measurement(cls, m: Measurement, weights: str = "uniform") -> NodeData:
@@ -128,17 +128,36 @@ class NodeData:
 
     @property
     def valid(self) -> BoolArray:
-        return np.isfinite(self.measured).all(axis=-1) & (self.weights > 0)
+        """(rows, cols) the nodes measured with a weight (read-only)."""
+        valid = self._derived.get("valid")
+        if valid is None:
+            valid = np.isfinite(self.measured).all(axis=-1) & (self.weights > 0)
+            valid.setflags(write=False)
+            self._derived["valid"] = valid
+        return valid
 
     def flat(
         self,
     ) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.int64], NDArray[np.int64]]:
-        """(U, X, w, row, col) at the valid nodes: measured, ideal, weights, indices."""
-        valid = self.valid
-        if not valid.any():
-            raise EstimationError("no usable node: every node is missing")
-        rows, cols = np.nonzero(valid)
-        return (self.measured[valid], self.lattice.nodes()[valid], self.weights[valid], rows, cols)
+        """(U, X, w, row, col) at the valid nodes: measured, ideal, weights, indices
+        (read-only arrays; a NodeData's arrays are not changed once it is made)."""
+        flat = self._derived.get("flat")
+        if flat is None:
+            valid = self.valid
+            if not valid.any():
+                raise EstimationError("no usable node: every node is missing")
+            rows, cols = np.nonzero(valid)
+            flat = (
+                self.measured[valid],
+                self.lattice.nodes()[valid],
+                self.weights[valid],
+                rows,
+                cols,
+            )
+            for arr in flat:
+                arr.setflags(write=False)
+            self._derived["flat"] = flat
+        return flat
 
     def subset(self, row_step: int, col_step: int) -> tuple[NodeData, BoolArray]:
         """Every ``row_step``-th row and ``col_step``-th column, and the mask of those kept."""
@@ -177,3 +196,13 @@ def repetition_noise(m: Measurement) -> FloatArray | None:
         return None
     var = m.variance[repeated] / m.counts[repeated][:, None]
     return np.asarray(np.mean(var, axis=0), dtype=np.float64)
+
+
+@lru_cache(maxsize=64)
+def _nodes(lattice: Lattice) -> FloatArray:
+    xs = lattice.x0 + np.arange(lattice.cols) * lattice.step_x
+    ys = lattice.y0 + np.arange(lattice.rows) * lattice.step_y
+    xx, yy = np.meshgrid(xs, ys)
+    nodes = np.stack([xx, yy], axis=-1)
+    nodes.setflags(write=False)
+    return nodes

@@ -23,7 +23,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from . import kernel_calls
+from . import dense, kernel_calls
 from .bases import (
     FIXED_BASES,
     evaluate_orthogonal,
@@ -362,7 +362,7 @@ def fit_poly(
 
     legendre = vander2d(s, t, degree, "legendre") * sw[:, None]
     norms = np.linalg.norm(legendre, axis=0)
-    sv_eq = scipy.linalg.svdvals(legendre / norms)
+    sv_eq = dense.singular_values(legendre / norms)
     rank = int(np.sum(sv_eq > sv_eq[0] * max(n, terms) * np.finfo(float).eps))
     cond_eq = float(sv_eq[0] / sv_eq[-1]) if sv_eq[-1] > 0 else float("inf")
     if rank < terms:
@@ -382,8 +382,8 @@ def fit_poly(
     if basis in FIXED_BASES:
         design = legendre if basis == "legendre" else vander2d(s, t, degree, basis) * sw[:, None]
         q, r = scipy.linalg.qr(design, mode="economic")
-        coefs = scipy.linalg.solve_triangular(r, q.T @ rhs)
-        sv = scipy.linalg.svdvals(r)
+        coefs = dense.solve_triangular(r, q.T @ rhs)
+        sv = dense.singular_values(r)
         C = None
     elif basis == "orthogonal":
         C, leg = cached_orthogonal_basis(s, t, degree, weights)

@@ -13,7 +13,7 @@ device. Per output coordinate c and plate node i,
   fit and of the calibration's own (a smooth distortion has almost none, noise has
   Var = 6σ²) and, for a poly or radial calibration, its residuals' mean square over
   their degrees of freedom, the smallest; in the forward direction mapped to plate mm
-  by the device's scale;
+  at each node through the calibration's own slope there (:func:`node_noise_mm`);
 - h_i the leverage of node i: exact for the polynomial (the hat matrix of its
   weighted design) and the radial model (of its Jacobian at the solution); for the
   refitted methods, the mean leverage the cross-validation implies
@@ -73,10 +73,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 
-from . import kernel_calls
+from . import dense, kernel_calls
 from .bases import n_terms, vander2d
 from .crossval import (
     MIN_REPETITIONS,
@@ -361,6 +360,28 @@ def _leverages(
 # --------------------------------------------------------------------------- maps
 
 
+def node_noise_mm(model: CalibrationModel, data: NodeData, noise_u: FloatArray) -> FloatArray:
+    """(n, 2) the node readings' noise variance in plate mm² at each valid node: the
+    device-unit variance through the calibration's own slope there, Σ_k J_ck² σ_k², J by
+    central differences of its forward map; the affine fit's slope
+    (:func:`device_scale`) where that is not finite.
+
+    A camera's slope varies over the field by its distortion (a wide-angle lens: ±15 %
+    between centre and corner), and with one affine scale the noise of the held-out
+    residuals was under-stated off the centre, its excess read as a model error (brown-
+    wide 9 × 13 read five times: 0.15–0.21 µm "model error" on two seeds of six, RMS of
+    error / uncertainty 0.39 and 0.57)."""
+    U = data.flat()[0]
+    step = 1e-5 * float(np.ptp(U, axis=0).max() or 1.0)
+    dx, dy = np.array([step, 0.0]), np.array([0.0, step])
+    probes = np.concatenate([U + dx, U - dx, U + dy, U - dy])
+    out = model.forward(probes).points.reshape(4, U.shape[0], 2)
+    jac = np.stack([out[0] - out[1], out[2] - out[3]], axis=-1) / (2.0 * step)  # (n, c, k)
+    noise = np.einsum("nck,k->nc", jac**2, np.asarray(noise_u, dtype=np.float64))
+    affine = (device_scale(data) ** 2) @ noise_u
+    return np.asarray(np.where(np.isfinite(noise), noise, affine[None, :]))
+
+
 def device_scale(data: NodeData) -> FloatArray:
     """(2, 2) Jacobian of the affine fit from device units to plate mm: a device-unit
     variance σ_u² is (J²) σ_u² in plate mm²."""
@@ -431,15 +452,17 @@ def uncertainty_of(
     h_fwd, h_inv = _leverages(model, data, params, (fit_fwd, fit_inv), cv)
     if noise_source == "second differences" and params.method in ("poly", "radial"):
         noise_u, noise_source = _residual_noise(fit_inv, h_inv, noise_u, noise_source)
-    # Device-unit noise in plate mm: through the affine part of the forward map.
-    noise_x = (device_scale(data) ** 2) @ noise_u
+    # Device-unit noise in plate mm at each node: through the calibration's own slope
+    # there; (n, 2) per node and coordinate, as the inverse's (uniform) is made too.
+    noise_x = node_noise_mm(model, data, noise_u)
+    noise_dev = np.broadcast_to(np.asarray(noise_u, dtype=np.float64), noise_x.shape)
     # A polynomial's model error as the polynomial two degrees higher sees it.
     nested = (
         [None, None]
         if params.method != "poly"
         else [
-            _nested_excess(U, fit_fwd, w, params.degree, noise_x),
-            _nested_excess(X, fit_inv, w, params.degree, noise_u),
+            _nested_excess(U, fit_fwd, w, params.degree, noise_x.mean(axis=0)),
+            _nested_excess(X, fit_inv, w, params.degree, noise_dev.mean(axis=0)),
         ]
     )
     maps: list[UncertaintyMap] = []
@@ -447,7 +470,7 @@ def uncertainty_of(
     for k, (name, noise, h, cv_res) in enumerate(
         (
             ("forward", noise_x, h_fwd, cv.forward / UM_PER_MM),
-            ("inverse", noise_u, h_inv, cv.inverse),
+            ("inverse", noise_dev, h_inv, cv.inverse),
         )
     ):
         ok = np.isfinite(cv_res).all(axis=1)
@@ -456,12 +479,13 @@ def uncertainty_of(
         # The plate-wide excess over noise counts only beyond its own standard error:
         # below that it is the estimate's sampling noise, not a model error.
         se = sq.std(axis=0, ddof=1) / np.sqrt(max(int(ok.sum()), 1)) if ok.sum() > 1 else 0.0
-        excess = np.maximum(0.0, mse - noise * (1.0 + h.mean(axis=0)) - se)
+        expected = (noise * (1.0 + h))[ok].mean(axis=0) if ok.any() else np.zeros(2)
+        excess = np.maximum(0.0, mse - expected - se)
         # Either view of the model error can miss what the other sees: a coherent local
         # misfit below the plate-wide significance, or an error that varies faster
         # than the plate step (the smoothing cannot keep it; the plate-wide excess does).
         # A held-out residual's noise: the reading's and the prediction's, σ²(1 + h).
-        held_var = noise[None, :] * (1.0 + h)
+        held_var = noise * (1.0 + h)
         bias2 = np.maximum(_systematic(cv_res, data, rows, cols, held_var), excess[None, :])
         seen = nested[k]
         if seen is not None:
@@ -473,8 +497,8 @@ def uncertainty_of(
             bias2 = np.minimum(bias2, between[rows, cols])
         elif held_readings is not None:
             # Any other residual map: held-out readings judge it at full density.
-            bias2 = np.minimum(bias2, np.maximum(0.0, held_readings[k] - noise[None, :] * h))
-        node = np.sqrt(noise[None, :] * h + bias2)
+            bias2 = np.minimum(bias2, np.maximum(0.0, held_readings[k] - noise * h))
+        node = np.sqrt(noise * h + bias2)
         table = np.full((*data.shape, 2), np.nan)
         table[rows, cols] = node
         valid = data.valid
@@ -485,7 +509,7 @@ def uncertainty_of(
         scale = UM_PER_MM if name == "forward" else 1.0
         info[name] = {
             "figures_unit": "um" if name == "forward" else "device",
-            "noise": (np.sqrt(noise) * scale).tolist(),
+            "noise": (np.sqrt(noise.mean(axis=0)) * scale).tolist(),
             "model_error": (np.sqrt(bias2.mean(axis=0)) * scale).tolist(),
             "mean_leverage": h.mean(axis=0).tolist(),
             "largest": maps[-1].largest * scale,
@@ -527,13 +551,11 @@ def _nested_excess(
     gram = design.T @ design
     b = design.T @ (values * sw)
     p = n_terms(degree)  # graded order: the first p terms span the calibration's degree
-    try:
-        richer = np.sum(b * scipy.linalg.cho_solve(scipy.linalg.cho_factor(gram), b), axis=0)
-        own = np.sum(
-            b[:p] * scipy.linalg.cho_solve(scipy.linalg.cho_factor(gram[:p, :p]), b[:p]), axis=0
-        )
-    except np.linalg.LinAlgError:
+    factor, own_factor = dense.cholesky(gram), dense.cholesky(gram[:p, :p])
+    if factor is None or own_factor is None:
         return None
+    richer = np.sum(b * dense.cho_solve(factor, b), axis=0)
+    own = np.sum(b[:p] * dense.cho_solve(own_factor, b[:p]), axis=0)
     k = n_terms(ref) - p
     mean_sq = (richer - own) / n
     se = noise * math.sqrt(2.0 * k) / n
@@ -829,10 +851,10 @@ class _LeaveOut:
         keep = np.ones(self.n, dtype=bool)
         keep[nodes] = False
         qs = self.q[self._rows(nodes)]
-        chol = scipy.linalg.cholesky(np.eye(self.q.shape[1]) - qs.T @ qs, lower=True)
-        z = scipy.linalg.solve_triangular(
-            chol, self.q[self._rows(np.flatnonzero(keep))].T, lower=True
-        )
+        chol = dense.cholesky(np.eye(self.q.shape[1]) - qs.T @ qs, lower=True)
+        if chol is None:
+            raise np.linalg.LinAlgError("the nodes left in do not determine the fit")
+        z = dense.solve_triangular(chol, self.q[self._rows(np.flatnonzero(keep))].T, lower=True)
         return self._per_node(np.sum(z**2, axis=0))
 
     def left_out(self, nodes: IntArray) -> tuple[FloatArray, FloatArray]:
@@ -844,13 +866,10 @@ class _LeaveOut:
         b = self._rows(nodes)
         qb = self.q[b]
         inner = np.eye(self.q.shape[1]) - qb.T @ qb
-        try:
-            factor = scipy.linalg.cho_factor(inner)
-        except np.linalg.LinAlgError:
+        factor = dense.cholesky(inner)
+        if factor is None or np.min(np.abs(np.diag(factor))) ** 2 <= 1e-12:  # as the CV
             return np.full((k, 2), np.nan), np.full((k, 2), np.nan)
-        if np.min(np.abs(np.diag(factor[0]))) ** 2 <= 1e-12:  # as the cross-validation
-            return np.full((k, 2), np.nan), np.full((k, 2), np.nan)
-        x = scipy.linalg.cho_solve(factor, qb.T)  # (I − Q_Sᵀ Q_S)⁻¹ Q_Sᵀ
+        x = dense.cho_solve(factor, qb.T)  # (I − Q_Sᵀ Q_S)⁻¹ Q_Sᵀ
         r = self._to_um(self.e[b] + qb @ (x @ self.e[b]), b)
         h_star = np.sum(qb * x.T, axis=1)
         return r, self._per_node(h_star / (1.0 + h_star))

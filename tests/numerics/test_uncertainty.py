@@ -540,3 +540,22 @@ def test_a_bowl_below_the_noise_is_in_the_uncertainty_of_a_plane(monkeypatch) ->
     assert 0.6 <= rms <= 1.6 and within >= 0.8
     monkeypatch.setattr(unc, "_nested_excess", lambda *args: None)
     assert ratio()[0] > 1.6
+
+
+def test_the_noise_in_plate_units_follows_the_calibrations_slope() -> None:
+    """Forward noise at each node: the device-unit variance through the calibration's
+    own Jacobian there (here the polynomial's, analytically), not one affine scale: on a
+    wide-angle lens the corners' differ from the centre's by the distortion."""
+    plate = camera_plate(9, 13)
+    device = SimulatedDevice.camera_lens("brown-wide", plate)
+    sim = simulate_plate(plate, device, repetitions=5, noise_um=1.0, seed=0)
+    data = NodeData.of_measurement(sim.measurement)
+    model = fit_model(data, FitParams.resolve(overrides={"method": "poly", "degree": 5}))
+    noise_u = np.array([0.04, 0.09])
+    got = unc.node_noise_mm(model, data, noise_u)
+    J = model.forward_poly.jacobian(data.flat()[0])
+    np.testing.assert_allclose(got, np.einsum("nck,k->nc", J**2, noise_u), rtol=1e-6)
+    centre = np.argmin(np.hypot(*data.flat()[1].T))
+    affine = (unc.device_scale(data) ** 2) @ noise_u
+    assert got.max() > 1.1 * got[centre].max()  # the corners' slope is not the centre's
+    assert np.all(np.abs(got.mean(axis=0) / affine - 1.0) < 0.2)

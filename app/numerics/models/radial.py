@@ -34,7 +34,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from .. import kernel_calls
+from .. import dense, kernel_calls
 from ..errors import EstimationError, ParameterError
 from ..lattice import Lattice, NodeData
 from ..poly import as_points
@@ -404,7 +404,7 @@ def _fit_radial_map(
     theta = sol.x
     J = sol.jac
     norms = np.linalg.norm(J, axis=0)
-    sv = scipy.linalg.svdvals(J / np.where(norms > 0, norms, 1.0))
+    sv = dense.singular_values(J / np.where(norms > 0, norms, 1.0))
     rank = int(np.sum(sv > sv[0] * max(J.shape) * np.finfo(float).eps))
     if rank < n_params:
         raise EstimationError(
