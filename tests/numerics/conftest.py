@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from app.numerics.lattice import NodeData
+from app.numerics.methods import fit_model
+from app.numerics.params import FitParams
 from app.numerics.plate import Plate
 from app.numerics.simulate import SimulatedDevice, SimulatedPlate, simulate_plate
 
@@ -42,3 +44,19 @@ def points_on_plate(plate: Plate, n: int, seed: int = 0, margin: float = 0.0) ->
     x0, x1, y0, y1 = plate.extent
     rng = np.random.default_rng(seed)
     return rng.uniform([x0 + margin, y0 + margin], [x1 - margin, y1 - margin], (n, 2))
+
+
+def spline_residual_error(
+    plate: Plate, device: SimulatedDevice, data: NodeData
+) -> tuple[float, str]:
+    """True forward RMS error, µm, of combined 3 + spline fitted on ``data`` (20 000
+    random plate points against the noise-free device), and the rule that chose the
+    forward x table's smoothing."""
+    params = FitParams.resolve(
+        overrides={"method": "combined", "degree": 3, "residual_interpolant": "spline"}
+    )
+    xy = points_on_plate(plate, 20_000, seed=1)
+    uv = device.distort(xy)
+    model = fit_model(data, params)
+    err = np.hypot(*(model.forward(uv).points - xy).T) * 1e3
+    return float(np.sqrt(np.mean(err**2))), model.forward_table.smoothing["x"]["rule"]

@@ -16,7 +16,7 @@ from app.numerics.plate import Measurement, Plate
 from app.numerics.serialize import dump_model, load_model
 from app.numerics.simulate import SimulatedDevice, camera_plate, simulate_plate
 
-from .conftest import points_on_plate
+from .conftest import points_on_plate, spline_residual_error
 
 TRUE = {"center": (0.6, -0.4), "k": (-0.04, 0.006, -0.001), "p": (3e-4, -2e-4)}
 HALF = float(np.hypot(18.0, 12.0))
@@ -203,23 +203,14 @@ def test_repeated_plates_keep_ripples_that_gcv_smooths_away(monkeypatch) -> None
     plate = Plate(9, 9, 20.0, 20.0)
     device = SimulatedDevice.film_scanner(plate)
     sim = simulate_plate(plate, device, repetitions=5, noise_um=1.0, seed=14)
-    params = FitParams.resolve(
-        overrides={"method": "combined", "degree": 3, "residual_interpolant": "spline"}
-    )
-    xy = points_on_plate(plate, 20_000, seed=1)
-    uv = device.distort(xy)
-
-    def true_error(data: NodeData) -> tuple[float, str]:
-        model = fit_model(data, params)
-        err = np.hypot(*(model.forward(uv).points - xy).T) * 1e3
-        return float(np.sqrt(np.mean(err**2))), model.forward_table.smoothing["x"]["rule"]
-
     data = NodeData.of_measurement(sim.measurement)
-    with_noise, rule = true_error(data)
+    with_noise, rule = spline_residual_error(plate, device, data)
     # Without the repetitions and without the spectrum's figure (which on 9 × 9 nodes
     # does not settle every output either way), GCV.
     monkeypatch.setattr(GridSmoother, "spectral_noise", lambda self, y, valid: None)
-    without, gcv = true_error(NodeData(data.lattice, data.measured, data.weights))
+    without, gcv = spline_residual_error(
+        plate, device, NodeData(data.lattice, data.measured, data.weights)
+    )
     assert (rule, gcv) == ("risk", "gcv")
     assert with_noise < 0.6 * without  # measured 0.83 µm against 1.71 µm
     assert with_noise < 1.0

@@ -8,14 +8,12 @@ import scipy.stats
 from numpy.testing import assert_allclose
 
 from app.numerics.lattice import NodeData
-from app.numerics.methods import fit_model
 from app.numerics.models import residual
 from app.numerics.models.residual import GCV_LAMBDAS, SPECTRAL_MIN_NODES, GridSmoother
-from app.numerics.params import FitParams
 from app.numerics.plate import Plate
 from app.numerics.simulate import SimulatedDevice, simulate_plate
 
-from .conftest import points_on_plate
+from .conftest import spline_residual_error
 
 
 def _explicit_basis(rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
@@ -120,22 +118,11 @@ def test_a_film_scanner_read_once_keeps_its_ripples() -> None:
     plate = Plate(25, 25, 8.0, 8.0)
     device = SimulatedDevice.film_scanner(plate)
     sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=26)
-    params = FitParams.resolve(
-        overrides={"method": "combined", "degree": 3, "residual_interpolant": "spline"}
-    )
-    xy = points_on_plate(plate, 20_000, seed=1)
-    uv = device.distort(xy)
     data = NodeData.of_measurement(sim.measurement)
-
-    def true_error() -> tuple[float, str]:
-        model = fit_model(data, params)
-        err = np.hypot(*(model.forward(uv).points - xy).T) * 1e3
-        return float(np.sqrt(np.mean(err**2))), model.forward_table.smoothing["x"]["rule"]
-
-    spectral, rule = true_error()
+    spectral, rule = spline_residual_error(plate, device, data)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(GridSmoother, "spectral_noise", lambda self, y, valid: None)
-        gcv, gcv_rule = true_error()
+        gcv, gcv_rule = spline_residual_error(plate, device, data)
     assert (rule, gcv_rule) == ("risk", "gcv")
     assert spectral < 0.75 * gcv
     assert spectral < 1.35
