@@ -24,7 +24,11 @@ def test_session_round_trip_and_forgeries() -> None:
     decoded = codec.decode(value)
     assert decoded is not None
     assert (decoded.csrf, decoded.key_hash) == (session.csrf, session.key_hash)
-    assert codec.decode(value[:-1] + ("A" if value[-1] != "A" else "B")) is None
+    # A forged signature: its first character (the last one of a base64 signature may
+    # carry only padding bits, so changing it can leave the signature as it was).
+    head, sig = value.rsplit(".", 1)
+    forged = head + "." + ("A" if sig[0] != "A" else "B") + sig[1:]
+    assert codec.decode(forged) is None
     assert codec.decode("x" + value) is None
     assert SessionCodec(b"other" * 8, 3600).decode(value) is None
     assert codec.decode("garbage") is None and codec.decode(None) is None
