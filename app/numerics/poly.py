@@ -247,16 +247,31 @@ class Poly2D:
 
 def derivative_coefficients(power: FloatArray, degree: int) -> tuple[FloatArray, FloatArray]:
     """(2, n_terms(m−1)) power coefficients of ∂P/∂s and ∂P/∂t (normalised coordinates)."""
+    (s_from, s_to, s_by), (t_from, t_to, t_by) = _derivative_maps(degree)
+    n_lower = n_terms(max(degree - 1, 0))
+    cs = np.zeros((2, n_lower))
+    ct = np.zeros((2, n_lower))
+    # Each lower term is the derivative of exactly one term: assignments, no sums.
+    cs[:, s_to] = power[s_from].T * s_by
+    ct[:, t_to] = power[t_from].T * t_by
+    return cs, ct
+
+
+@lru_cache(maxsize=16)
+def _derivative_maps(
+    degree: int,
+) -> tuple[tuple[NDArray[np.intp], NDArray[np.intp], FloatArray], ...]:
+    """Per variable: the terms s^a t^b with a > 0 (b > 0), the index of s^(a−1) t^b
+    (s^a t^(b−1)) among the terms of degree m − 1, and the factor a (b)."""
     exps = term_exponents(degree)
     lower = {(int(a), int(b)): k for k, (a, b) in enumerate(term_exponents(max(degree - 1, 0)))}
-    cs = np.zeros((2, len(lower)))
-    ct = np.zeros((2, len(lower)))
-    for k, (a, b) in enumerate(exps):
-        if a > 0:
-            cs[:, lower[(int(a) - 1, int(b))]] += a * power[k]
-        if b > 0:
-            ct[:, lower[(int(a), int(b) - 1)]] += b * power[k]
-    return cs, ct
+    maps = []
+    for var in (0, 1):
+        src = [k for k, e in enumerate(exps) if e[var] > 0]
+        dst = [lower[(int(exps[k][0]) - (var == 0), int(exps[k][1]) - (var == 1))] for k in src]
+        by = np.array([float(exps[k][var]) for k in src])
+        maps.append((np.array(src, dtype=np.intp), np.array(dst, dtype=np.intp), by))
+    return tuple(maps)
 
 
 def _horner_py(coef: Any, m: int, s: float, t: float) -> tuple[float, float]:

@@ -76,9 +76,20 @@ def figures(res: FloatArray, rows: NDArray[np.int64], cols: NDArray[np.int64]) -
 
 
 def histogram(values: FloatArray, lo: float, hi: float, bins: int) -> dict[str, list[Any]]:
+    """``np.histogram(values, bins, range=(lo, hi))``, the same counts and edges, by one
+    bincount (np.histogram's general path cost ~0.1 ms a call, 14 calls a fit): a value's
+    bin from its offset, corrected by one where rounding put it across an edge, the last
+    edge inside the last bin, values outside the range left out."""
     if not hi > lo:
         hi = lo + 1.0
-    counts, edges = np.histogram(values, bins=bins, range=(lo, hi))
+    edges = np.linspace(lo, hi, bins + 1)
+    v = np.asarray(values, dtype=np.float64)
+    v = v[(v >= lo) & (v <= hi)]
+    idx = ((v - lo) * (bins / (hi - lo))).astype(np.intp)
+    idx[idx == bins] -= 1
+    idx[v < edges[idx]] -= 1
+    idx[(v >= edges[idx + 1]) & (idx != bins - 1)] += 1
+    counts = np.bincount(idx, minlength=bins)
     return {"edges": edges.tolist(), "counts": counts.tolist()}
 
 

@@ -10,7 +10,7 @@ from app.numerics.lattice import NodeData
 from app.numerics.models import fit_polynomial
 from app.numerics.params import FitParams
 from app.numerics.plate import Measurement
-from app.numerics.report import drift, figures, histograms
+from app.numerics.report import drift, figures, histogram, histograms
 
 from .conftest import node_data
 
@@ -138,3 +138,20 @@ def test_drift_compares_only_where_both_calibrations_are_valid(scanner) -> None:
     assert d["out_of_domain_nodes"] == 15 * 17 - 7 * 9
     assert d["field"]["x"][0][0] is None and d["field"]["x"][7][8] is not None
     assert d["max_um"] < 10.0  # no extrapolation in the figures
+
+
+def test_histogram_counts_as_numpy_does() -> None:
+    """The bincount histogram equals np.histogram's counts and edges, values on the edges
+    included, and leaves out what lies outside the range."""
+    rng = np.random.default_rng(0)
+    for trial in range(300):
+        bins = int(rng.integers(1, 26))
+        v = rng.normal(size=int(rng.integers(0, 300))) * rng.uniform(1e-6, 10.0)
+        lo, hi = (float(v.min()), float(v.max())) if v.size else (0.0, 1.0)
+        if trial % 5 == 0:
+            v = np.concatenate([v, np.linspace(lo, hi, bins + 1)])
+        if trial % 7 == 0:
+            lo, hi = lo / 2, hi / 2  # some values outside
+        got = histogram(v, lo, hi, bins)
+        counts, edges = np.histogram(v, bins=bins, range=(lo, hi) if hi > lo else (lo, lo + 1))
+        assert got == {"edges": edges.tolist(), "counts": counts.tolist()}
