@@ -253,43 +253,64 @@ def radial_newton(
     A step is accepted while the Jacobian keeps the orientation ``orient`` (the sign
     of det J at the centre); the iteration stops when the step is below ``tol``
     (input units) and fails after ``maxit`` steps.
+
+    Steps go in passes over a block, each point's k-th step in the k-th pass: a point's
+    steps are one chain of dependent evaluations and divisions, the points of a pass are
+    independent, and the processor overlaps them (the same arithmetic per point as one
+    point at a time).
     """
     tf = targets.reshape(2 * targets.shape[0])
     sf = start.reshape(2 * targets.shape[0])
     of = out.reshape(2 * targets.shape[0])
     n_pts = targets.shape[0]
+    us = np.empty(BLOCK)
+    vs = np.empty(BLOCK)
+    live = np.empty(BLOCK, dtype=np.bool_)
+    ok = np.empty(BLOCK, dtype=np.bool_)
     blk = fetch_add(counter, 0)
     while 0 <= blk < n_blk:
         lo = blk * BLOCK
         m = min(BLOCK, n_pts - lo)
-        for n in range(lo, lo + m):
-            tx = tf[2 * n]
-            ty = tf[2 * n + 1]
-            u = sf[2 * n]
-            v = sf[2 * n + 1]
-            ok = False
-            for _ in range(maxit):
+        for i in range(m):
+            us[i] = sf[2 * (lo + i)]
+            vs[i] = sf[2 * (lo + i) + 1]
+            live[i] = True
+            ok[i] = False
+        for _ in range(maxit):
+            left = False
+            for i in range(m):
+                if not live[i]:
+                    continue
+                u = us[i]
+                v = vs[i]
                 x, y = _radial(rp, u, v)
                 j00, j01, j10, j11 = _radial_jacobian(rp, u, v)
                 det = j00 * j11 - j01 * j10
                 if not det * orient > 0.0:
-                    break
-                rx = tx - x
-                ry = ty - y
+                    live[i] = False
+                    continue
+                rx = tf[2 * (lo + i)] - x
+                ry = tf[2 * (lo + i) + 1] - y
                 du = (j11 * rx - j01 * ry) / det
                 dv = (j00 * ry - j10 * rx) / det
-                u += du
-                v += dv
+                us[i] = u + du
+                vs[i] = v + dv
                 if abs(du) <= tol and abs(dv) <= tol:
-                    ok = True
-                    break
-            if ok:
-                of[2 * n] = u
-                of[2 * n + 1] = v
+                    ok[i] = True
+                    live[i] = False
+                else:
+                    left = True
+            if not left:
+                break
+        for i in range(m):
+            n = lo + i
+            if ok[i]:
+                of[2 * n] = us[i]
+                of[2 * n + 1] = vs[i]
             else:
                 of[2 * n] = np.nan
                 of[2 * n + 1] = np.nan
-            bad[n] = not ok
+            bad[n] = not ok[i]
         fetch_add(counter, 1)
         blk = fetch_add(counter, 0)
 
