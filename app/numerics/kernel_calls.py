@@ -63,11 +63,14 @@ def poly_newton(
     orient: float,
     tol: float,
     maxit: int,
+    out: FloatArray | None = None,
 ) -> tuple[FloatArray, BoolArray]:
     """Inputs u with P(u) = targets by Newton from ``start``, and the failure mask
-    (unconverged, singular, or a Jacobian whose sign differs from ``orient``)."""
+    (unconverged, singular, or a Jacobian whose sign differs from ``orient``). ``out``
+    may be ``start`` itself (a block copies its starts into its outputs first)."""
     n = targets.shape[0]
-    out, bad = np.empty_like(targets), _flags(n)
+    out = np.empty_like(targets) if out is None else out
+    bad = _flags(n)
     kernels.run(
         "poly_newton",
         poly.degree,

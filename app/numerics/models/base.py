@@ -200,7 +200,11 @@ class CalibrationModel(ABC):
 
 
 def newton_poly(
-    forward: Poly2D, targets: FloatArray, start: FloatArray, orient: float
+    forward: Poly2D,
+    targets: FloatArray,
+    start: FloatArray,
+    orient: float,
+    out: FloatArray | None = None,
 ) -> tuple[FloatArray, BoolArray]:
     return kernel_calls.poly_newton(
         targets,
@@ -209,6 +213,7 @@ def newton_poly(
         orient=orient,
         tol=newton_tolerance(forward.window),
         maxit=NEWTON_MAXIT,
+        out=out,
     )
 
 

@@ -57,11 +57,12 @@ def base_of_dict(d: dict[str, Any]) -> BaseMap:
 def solve_base(
     base: BaseMap, targets: FloatArray, start: FloatArray, orient: float
 ) -> tuple[FloatArray, BoolArray]:
-    """Inputs u with base(u) = targets, by Newton from ``start`` (which the radial
-    solve overwrites with them: callers pass a start of their own)."""
+    """Inputs u with base(u) = targets, by Newton from ``start``, which the solve
+    overwrites with them (callers pass a start of their own: no new array of 10⁶
+    points to fault in)."""
     if isinstance(base, RadialMap):
         return base.solve(targets, start, orient, out=start)
-    return newton_poly(base, targets, start, orient)
+    return newton_poly(base, targets, start, orient, out=start)
 
 
 @dataclass(frozen=True, eq=False)
