@@ -378,8 +378,11 @@ def node_noise_mm(model: CalibrationModel, data: NodeData, noise_u: FloatArray) 
     out = model.forward(probes).points.reshape(4, U.shape[0], 2)
     jac = np.stack([out[0] - out[1], out[2] - out[3]], axis=-1) / (2.0 * step)  # (n, c, k)
     noise = np.einsum("nck,k->nc", jac**2, np.asarray(noise_u, dtype=np.float64))
+    finite = np.isfinite(noise)
+    if finite.all():  # the affine fit only where a slope is missing
+        return np.asarray(noise)
     affine = (device_scale(data) ** 2) @ noise_u
-    return np.asarray(np.where(np.isfinite(noise), noise, affine[None, :]))
+    return np.asarray(np.where(finite, noise, affine[None, :]))
 
 
 def device_scale(data: NodeData) -> FloatArray:

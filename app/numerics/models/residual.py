@@ -308,6 +308,10 @@ SPECTRAL_MIN_NODES = 64
 #: E[χ²₁ | χ²₁ < T] (= P(χ²₃ < T) / P(χ²₁ < T)), the truncated mean's bias.
 _TRUNCATE = float(scipy.stats.chi2.ppf(0.99, 1))
 _TRUNCATED_MEAN = float(scipy.stats.chi2.cdf(_TRUNCATE, 3) / 0.99)
+_CHI2_MEDIAN = float(scipy.stats.chi2.ppf(0.5, 1))
+#: Residual sums of squares and effective degrees of freedom for every λ, and the number
+#: of measured nodes (:meth:`GridSmoother._rss_edf`).
+RssEdf = tuple[FloatArray, FloatArray, int]
 
 
 def _difference_eig(n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -403,9 +407,12 @@ class GridSmoother:
             rss = np.sum(np.where(valid, y - fitted, 0.0) ** 2, axis=(1, 2))
         return rss, gains.sum(axis=(1, 2)) * (n / valid.size), n
 
-    def _gcv_lambda(self, y: FloatArray, valid: BoolArray) -> tuple[float, float, float]:
-        """(λ, GCV, effective degrees of freedom) minimising GCV over the measured nodes."""
-        rss, edf, n = self._rss_edf(y, valid)
+    def _gcv_lambda(
+        self, y: FloatArray, valid: BoolArray, sums: RssEdf | None = None
+    ) -> tuple[float, float, float]:
+        """(λ, GCV, effective degrees of freedom) minimising GCV over the measured nodes
+        (``sums``: :meth:`_rss_edf` of ``y``, where already made)."""
+        rss, edf, n = self._rss_edf(y, valid) if sums is None else sums
         # An interpolating λ (edf → n) has GCV → 0/0: never a choice.
         with np.errstate(divide="ignore", invalid="ignore"):
             scores = np.where(n - edf >= 1.0, n * rss / (n - edf) ** 2, np.inf)
@@ -417,7 +424,7 @@ class GridSmoother:
         return best
 
     def _ubre_lambda(
-        self, y: FloatArray, valid: BoolArray, noise_var: float
+        self, y: FloatArray, valid: BoolArray, noise_var: float, sums: RssEdf | None = None
     ) -> tuple[float, float, float]:
         """(λ, risk, effective degrees of freedom) minimising the unbiased risk
         estimate RSS/n − σ² + 2σ² tr H / n (Mallows' C_L) for a known noise σ².
@@ -426,7 +433,7 @@ class GridSmoother:
         GCV estimates σ² from the residuals themselves and so smooths away real
         structure near the lattice's resolution as if it were noise.
         """
-        rss, edf, n = self._rss_edf(y, valid)
+        rss, edf, n = self._rss_edf(y, valid) if sums is None else sums
         risk = rss / n - noise_var + 2.0 * noise_var * edf / n
         k = int(np.argmin(risk))
         return float(GCV_LAMBDAS[k]), float(risk[k]), float(edf[k])
@@ -451,7 +458,7 @@ class GridSmoother:
             return None
         upper = self.penalty >= np.quantile(self.penalty, 1.0 - SPECTRAL_SHARE)
         c2 = (self.Vy.T @ filled @ self.Vx)[upper] ** 2
-        var = float(np.median(c2)) / float(scipy.stats.chi2.ppf(0.5, 1))
+        var = float(np.median(c2)) / _CHI2_MEDIAN
         for _ in range(20):
             kept = c2[c2 < _TRUNCATE * var]
             new = float(kept.mean()) / _TRUNCATED_MEAN if kept.size else var
@@ -474,21 +481,21 @@ class GridSmoother:
         can be read off the residuals' spectrum (:meth:`spectral_noise`); by GCV
         otherwise."""
         filled = y if valid.all() else harmonic_fill(y, valid)
+        sums = self._rss_edf(filled, valid)  # both rules' residual sums, made once
         source = "repetitions"
         if noise_var is None and spectral:
-            lam, score, edf = self._gcv_lambda(filled, valid)
-            n = int(valid.sum())
+            _, score, edf = self._gcv_lambda(filled, valid, sums)
+            n = sums[2]
             read_off = self.spectral_noise(filled, valid)
             # GCV's λ is the risk estimate's at the noise its residuals imply; the
             # spectrum's figure is taken where it is the smaller: a rough distortion
             # GCV counted as noise. Where the distortion is not sparse in the spectrum
             # either (ripples on a 9 × 9 plate) the spectrum says more, and GCV stands.
-            if read_off is None or not read_off < score * (n - edf) / n:
-                info: dict[str, Any] = {"lambda": lam, "rule": "gcv", "gcv": score, "edf": edf}
-                return self._solve(y, valid, lam), info
-            noise_var, source = read_off, "spectrum"
+            if read_off is not None and read_off < score * (n - edf) / n:
+                noise_var, source = read_off, "spectrum"
+        info: dict[str, Any]
         if noise_var is not None and noise_var > 0 and valid.sum() >= 4:
-            lam, score, edf = self._ubre_lambda(filled, valid, noise_var)
+            lam, score, edf = self._ubre_lambda(filled, valid, noise_var, sums)
             info = {
                 "lambda": lam,
                 "rule": "risk",
@@ -498,7 +505,7 @@ class GridSmoother:
                 "noise_from": source,
             }
         else:
-            lam, score, edf = self._gcv_lambda(filled, valid)
+            lam, score, edf = self._gcv_lambda(filled, valid, sums)
             info = {"lambda": lam, "rule": "gcv", "gcv": score, "edf": edf}
         return self._solve(y, valid, lam), info
 
