@@ -17,7 +17,10 @@ makes every map fill that gap equally badly. Among those within that check's
 standard error of its best — or among all tied candidates on a plate read once —
 the simplest wins (:func:`complexity`: the number of fitted parameters, then the
 order listed), so the choice is deterministic and never rewards a flexible model
-for noise.
+for noise — except that on a plate read once or twice a tied bilinear residual table
+through every node whose held-out node error is below the simplest global model's
+wins over it (:func:`_simplest_by_nodes`: a node fold overstates such a table's error
+at full density).
 """
 
 from __future__ import annotations
@@ -71,7 +74,11 @@ TIE_RULE = (
     "density on the others, the 8 tied candidates of lowest held-out error and "
     "their alternatives differing only in the residual map, the 2 % of nodes where "
     "they disagree most left out; candidates within its standard error of it are "
-    "tied again), and the simplest of those wins"
+    "tied again), and the simplest of those wins; on a plate read once or twice, the "
+    "simplest tied candidate wins, unless it is a global model (poly, radial) and a "
+    "tied bilinear residual table through every node (k=1) has a lower held-out error "
+    "(a held-out node judges such a table across a two-step gap, where it is used "
+    "across one), then the simplest such table"
 )
 
 
@@ -241,13 +248,53 @@ def _simplest(rows: list[dict[str, Any]], among: list[int]) -> int:
     return min(among, key=lambda i: (rows[i]["complexity"], i))
 
 
+def _is_node_table(row: dict[str, Any]) -> bool:
+    """A residual map through every node: combined with a bilinear table, k = 1.
+
+    Not a spline: it smooths, and where it smooths the residuals away it is its base
+    model, whose held-out figure it can undercut by chance. Not k > 1: a held-out node
+    leaves no gap in a coarser table. Not interp: its held-out node is filled by its
+    hole-filling polynomial, not by its cells, so its node figure does not overstate
+    its error (on a strongly curved map it understates it)."""
+    p = row["params"]
+    return bool(
+        p["method"] == "combined"
+        and p.get("residual_interpolant") == "bilinear"
+        and p.get("residual_step") == 1
+    )
+
+
+def _simplest_by_nodes(rows: list[dict[str, Any]], tied: list[int]) -> int:
+    """The simplest tied candidate — unless it is a global model (poly, radial) and a
+    tied residual table through every node has the lower held-out node error, then the
+    simplest such table.
+
+    A node fold judges a global model at practically its own density (p parameters,
+    n ≫ p nodes), but a table through every node across the two-step gap the held-out
+    node leaves, where it will be used across one step: its node figure overstates its
+    error at full density. A table that is nevertheless lower is the better at full
+    density; on a white-noise residual its held-out error exceeds a correct global
+    model's (it adds its neighbours' noise to the held-out node's), so the rule does
+    not reward a table for noise."""
+    simplest = _simplest(rows, tied)
+    if rows[simplest]["params"]["method"] == "combined":
+        return simplest
+
+    def s_r(i: int) -> float:
+        return float(rows[i]["cv"]["forward"]["s_R"])
+
+    lower = [i for i in tied if _is_node_table(rows[i]) and s_r(i) < s_r(simplest)]
+    return _simplest(rows, lower) if lower else simplest
+
+
 def _tie_break(
     measurement: Measurement, resolved: list[FitParams], rows: list[dict[str, Any]]
 ) -> TieBreak:
     """How tied candidates are told apart: by held-out repetitions where the plate has
-    them (else, and among candidates those tie too, the simplest wins)."""
+    them (else :func:`_simplest_by_nodes`; among candidates those tie too, the
+    simplest wins)."""
     if measurement.repetitions < MIN_REPETITIONS:
-        return lambda tied: _simplest(rows, tied)
+        return lambda tied: _simplest_by_nodes(rows, tied)
 
     def by_repetitions(tied: list[int]) -> int:
         # Bounded cost: the tied candidates with the lowest held-out node error, and
@@ -264,11 +311,11 @@ def _tie_break(
             except CalibrationError:
                 continue
         if len(errors) < 2:
-            return _simplest(rows, tied)
+            return _simplest_by_nodes(rows, tied)
         common = np.logical_and.reduce([np.isfinite(e) for e in errors.values()])
         common &= ~_disputed(errors, common)
         if common.sum() < 2:
-            return _simplest(rows, tied)
+            return _simplest_by_nodes(rows, tied)
         sq = {i: e[common] for i, e in errors.items()}
         for i, e in sq.items():
             check: dict[str, Any] = {"s_R": math.sqrt(float(np.mean(e))), "nodes": e.size}

@@ -11,7 +11,7 @@ from app.numerics.errors import ParameterError
 from app.numerics.fit import fit, fit_model
 from app.numerics.params import FitParams
 from app.numerics.plate import Measurement, Plate
-from app.numerics.selection import _within_se, selection_table
+from app.numerics.selection import _simplest_by_nodes, _within_se, selection_table
 from app.numerics.simulate import Bump, SimulatedDevice, simulate_plate
 
 from .conftest import node_data, points_on_plate
@@ -244,6 +244,58 @@ def test_on_a_repeated_plate_the_repetitions_break_ties() -> None:
     assert (chosen.method, chosen.residual_interpolant) == ("combined", "spline")
     assert err5 < 0.9  # measured 0.82 µm (1.06 with the tied bilinear table)
     assert errors[1][0].method == "radial" and errors[1][1] > 2.0  # the simplest: 2.4 µm
+
+
+def _row(params: dict, s_r: float, complexity: int) -> dict:
+    return {"params": params, "cv": {"forward": {"s_R": s_r}}, "complexity": complexity}
+
+
+TABLE = {"method": "combined", "residual_interpolant": "bilinear", "residual_step": 1}
+
+
+def test_read_once_a_tied_node_table_below_the_simplest_global_model_wins() -> None:
+    """Node folds judge a table through every node across a two-step gap: tied with a
+    global model and lower even so, the table wins (the simplest of such tables);
+    otherwise, and where the simplest is a residual map itself, the simplest tied
+    candidate."""
+    rows = [
+        _row({"method": "radial"}, 2.83, 9),
+        _row({"method": "poly"}, 2.80, 20),
+        _row(TABLE, 2.74, 182),
+        _row(TABLE, 2.79, 175),
+        _row({**TABLE, "residual_interpolant": "spline"}, 2.60, 93),
+        _row({"method": "interp"}, 2.50, 163),
+        _row({**TABLE, "residual_step": 2}, 2.50, 60),
+        _row({**TABLE, "residual_interpolant": "spline"}, 2.95, 48),
+    ]
+    assert _simplest_by_nodes(rows, [0, 1, 2, 3]) == 3  # both below 2.83: 175 < 182
+    assert _simplest_by_nodes(rows, [0, 1, 2]) == 2
+    assert _simplest_by_nodes(rows, [1, 2]) == 2
+    assert _simplest_by_nodes(rows, [1, 3]) == 3
+    assert _simplest_by_nodes(rows, [2, 3, 7]) == 7  # the simplest is a map: it stands
+    # Neither a spline (it may smooth the residuals away and undercut its base by
+    # chance), nor a coarser table (a held-out node leaves no gap in it), nor interp
+    # (its held-out node is its hole-filling polynomial's): the simplest stands.
+    assert _simplest_by_nodes(rows, [0, 4]) == 0
+    assert _simplest_by_nodes(rows, [0, 5]) == 0
+    assert _simplest_by_nodes(rows, [1, 6]) == 1
+
+
+def test_film_scanner_read_once_takes_the_residual_map_node_folds_rank_lower() -> None:
+    """Film scanner 9 × 9 read once (seed 10): radial 1 (2.83 µm held out, the simplest)
+    ties with the bilinear table on poly 3 (2.74 µm); at full density the table is at
+    1.41 µm true error against radial 1's 2.42 (scipy's thin-plate spline: 1.32)."""
+    plate = Plate(9, 9, 20.0, 20.0)
+    device = SimulatedDevice.film_scanner(plate)
+    sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=10)
+    result = fit(sim.measurement, FitParams(method="auto"))
+    rows = {r["label"]: r for r in result.report["selection"]["candidates"]}
+    assert rows["radial 1 terms"]["tied_with_best"]
+    assert rows["combined degree 3 (k=1, lsq)"]["tied_with_best"]
+    assert result.report["selection"]["best"]["label"] == "combined degree 3 (k=1, lsq)"
+    xy = points_on_plate(plate, 20_000, seed=2)
+    err = np.hypot(*(result.model.forward(device.distort(xy)).points - xy).T) * 1e3
+    assert float(np.sqrt(np.mean(err**2))) < 1.5
 
 
 def test_two_readings_do_not_break_ties() -> None:
