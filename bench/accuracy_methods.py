@@ -346,7 +346,12 @@ def _label(p: FitParams) -> str:
     if d.get("residual_interpolant") not in (None, "bilinear"):
         extra += f" {d['residual_interpolant']}"
     if p.method == "combined":
-        return f"combined {p.degree}{extra}"
+        # the degree is a polynomial base's; a radial base has none
+        return (
+            f"combined{extra}"
+            if d.get("combined_base") == "radial"
+            else f"combined {p.degree}{extra}"
+        )
     return p.method
 
 
