@@ -204,3 +204,17 @@ def test_idempotent_fit(client: TestClient, keys: Keys) -> None:
     ]
     assert versions == [1]
     assert np.isfinite(first["summary"]["forward"]["s_R"])
+
+
+def test_auto_on_a_three_row_plate(client: TestClient, keys: Keys) -> None:
+    """A plate of three rows: the spline candidates' tables are quadratic along the
+    columns (they failed with FITPACK's raw error, and the fit with a 500)."""
+    device = make_device(client)
+    grid = upload(client, device, simulated(rows=3, cols=7, repetitions=1), params={"fit": "false"})
+    cal = fit_calibration(
+        client, device, grid["grid"]["id"], keys.operator, params={"method": "auto"}
+    )
+    full = client.get(f"/v1/devices/{device}/calibrations/{cal['version']}", headers=keys.reader)
+    rows = full.json()["report"]["selection"]["candidates"]
+    spline = [r for r in rows if r["params"].get("residual_interpolant") == "spline"]
+    assert any(r["error"] is None for r in spline)

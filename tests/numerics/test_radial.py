@@ -7,6 +7,7 @@ from scipy.interpolate import RectBivariateSpline
 
 from app.numerics.crossval import cross_validate, fold_ids
 from app.numerics.errors import EstimationError, ParameterError
+from app.numerics.fit import fit
 from app.numerics.lattice import NodeData
 from app.numerics.methods import fit_model
 from app.numerics.models import fit_radial_map
@@ -145,6 +146,52 @@ def test_the_spline_is_the_bicubic_of_the_smoothed_values() -> None:
         )
         ref = RectBivariateSpline(np.arange(7.0), np.arange(9.0), z, kx=3, ky=3, s=0)
         assert_allclose(out[:, o], ref.ev(fi, fj), atol=1e-15)
+
+
+@pytest.mark.parametrize("shape", [(3, 7), (2, 6), (6, 3), (4, 4)])
+def test_the_spline_of_a_thin_lattice_has_each_axis_own_degree(shape) -> None:
+    """Fewer than four nodes along one axis: the interpolant is of degree n − 1 along
+    that axis and cubic along the other (FITPACK's own interpolant; the table was
+    built with the two degrees swapped and FITPACK refused: auto on a 3-row plate
+    failed with its raw error)."""
+    rows, cols = shape
+    plate = Plate(rows, cols, 10.0, 10.0)
+    sim = simulate_plate(plate, seed=1)
+    data = NodeData.of_measurement(sim.measurement)
+    residuals = np.random.default_rng(0).normal(0.0, 1e-3, (rows, cols, 2))
+    table = spline_table(data.lattice, np.ones(shape, bool), residuals)
+    xy = points_on_plate(plate, 500, seed=4)
+    out = np.zeros_like(xy)
+    table.add_to(data.lattice, xy, out)
+    fi = (xy[:, 1] - data.lattice.y0) / data.lattice.step_y
+    fj = (xy[:, 0] - data.lattice.x0) / data.lattice.step_x
+    smoother = GridSmoother(rows, cols)
+    for o, name in enumerate(("x", "y")):
+        z = smoother._solve(
+            residuals[..., o], np.ones(shape, bool), table.smoothing[name]["lambda"]
+        )
+        ref = RectBivariateSpline(
+            np.arange(float(rows)),
+            np.arange(float(cols)),
+            z,
+            kx=min(3, rows - 1),
+            ky=min(3, cols - 1),
+            s=0,
+        )
+        assert_allclose(out[:, o], ref.ev(fi, fj), atol=1e-15)
+    spline = fit(
+        sim.measurement, FitParams(method="combined", degree=1, residual_interpolant="spline")
+    )
+    assert spline.model.interpolant == "spline"
+    # auto's spline candidates fail only where their base cannot be fitted
+    result = fit(sim.measurement, FitParams(method="auto"))
+    assert result.report["selection"]["best"] is not None
+    errors = [
+        r["error"]
+        for r in result.report["selection"]["candidates"]
+        if r["params"].get("residual_interpolant") == "spline" and r["error"] is not None
+    ]
+    assert all(e.startswith(("combined forward ", "combined inverse ")) for e in errors), errors
 
 
 def test_gcv_smooths_noise_away_and_keeps_a_signal() -> None:

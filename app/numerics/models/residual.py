@@ -609,26 +609,45 @@ def base_image_table(lattice: Lattice, z: FloatArray, info: dict[str, Any]) -> P
 
 
 def _bicubic(values: FloatArray) -> FloatArray:
-    """Per-cell power coefficients of the bicubic interpolating spline of node values."""
+    """Per-cell power coefficients of the bicubic interpolating spline of node values.
+
+    The tensor-product interpolant is linear in the values and separable, so each
+    output's coefficients are A_y V A_xᵀ with the per-axis matrices of
+    :func:`_cell_power_map` (made once per lattice size): the same spline as FITPACK's
+    RectBivariateSpline with s = 0, in two small matrix products.
+    """
     rows, cols = values.shape[:2]
-    iy, ix = np.arange(rows, dtype=float), np.arange(cols, dtype=float)
-    ky, kx = min(3, rows - 1), min(3, cols - 1)
-    local = np.linspace(0.0, 1.0, 4)
-    # Sample every cell at 4 × 4 points; within a cell the spline is one polynomial
-    # (its knots are nodes), so the samples determine the cell's coefficients exactly.
-    yy = (iy[:-1, None] + local[None, :]).ravel()
-    xx = (ix[:-1, None] + local[None, :]).ravel()
-    vinv = _power_vandermonde()
+    ay, ax = _cell_power_map(rows), _cell_power_map(cols)
     coef = np.empty((rows - 1, cols - 1, 32))
     for o in range(2):
-        spline = scipy.interpolate.RectBivariateSpline(iy, ix, values[..., o], kx=kx, ky=ky, s=0)
-        F = spline(yy, xx).reshape(rows - 1, 4, cols - 1, 4)
-        # F[i, t, j, s] = Σ c[b, a] s^a t^b  ⇒  c = V⁻¹ F V⁻ᵀ per cell, flattened
-        # b-major; two matrix products (8× faster than the three-operand einsum).
-        h = F @ vinv.T  # [i, t, j, a]
-        c = np.tensordot(vinv, h, axes=([1], [1])).transpose(1, 2, 0, 3)  # [i, j, b, a]
-        coef[..., 16 * o : 16 * (o + 1)] = c.reshape(rows - 1, cols - 1, 16)
+        c = (ay @ values[..., o] @ ax.T).reshape(rows - 1, 4, cols - 1, 4)
+        coef[..., 16 * o : 16 * (o + 1)] = c.transpose(0, 2, 1, 3).reshape(rows - 1, cols - 1, 16)
     return coef
+
+
+@lru_cache(maxsize=64)
+def _cell_power_map(n: int) -> FloatArray:
+    """(4(n − 1), n): node values ↦ each cell's power coefficients (1, s, s², s³) of the
+    1-D interpolating spline through them (FITPACK's s = 0 spline of degree min(3, n − 1),
+    knots at the nodes with not-a-knot ends, as RectBivariateSpline places them).
+
+    Column p is the spline through the p-th unit vector, sampled at 4 points a cell
+    and mapped to power coefficients (within a cell the spline is one cubic: its knots
+    are nodes, so 4 samples determine it)."""
+    x = np.arange(n, dtype=float)
+    at = (x[:-1, None] + np.linspace(0.0, 1.0, 4)[None, :]).ravel()
+    unit = np.eye(n)
+    samples = np.stack(
+        [
+            scipy.interpolate.InterpolatedUnivariateSpline(x, unit[p], k=min(3, n - 1))(at)
+            for p in range(n)
+        ],
+        axis=1,
+    )  # (4(n − 1), n): [cell i, sample t] × node p
+    vinv = _power_vandermonde()
+    out = np.einsum("at,itp->iap", vinv, samples.reshape(n - 1, 4, n)).reshape(4 * (n - 1), n)
+    freeze(out)
+    return out
 
 
 def between_node_error2(table: ResidualTable) -> FloatArray:
