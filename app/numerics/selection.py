@@ -277,7 +277,7 @@ def _simplest_by_nodes(rows: list[dict[str, Any]], tied: list[int]) -> int:
     model's (it adds its neighbours' noise to the held-out node's), so the rule does
     not reward a table for noise."""
     simplest = _simplest(rows, tied)
-    if rows[simplest]["params"]["method"] == "combined":
+    if rows[simplest]["params"]["method"] not in ("poly", "radial"):
         return simplest
 
     def s_r(i: int) -> float:

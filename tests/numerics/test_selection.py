@@ -279,6 +279,8 @@ def test_read_once_a_tied_node_table_below_the_simplest_global_model_wins() -> N
     assert _simplest_by_nodes(rows, [0, 4]) == 0
     assert _simplest_by_nodes(rows, [0, 5]) == 0
     assert _simplest_by_nodes(rows, [1, 6]) == 1
+    rows[5]["complexity"] = 5  # interp the simplest: not a global model, it stands
+    assert _simplest_by_nodes(rows, [2, 5]) == 5
 
 
 def test_film_scanner_read_once_takes_the_residual_map_node_folds_rank_lower() -> None:
