@@ -40,6 +40,9 @@ from .report import UM_PER_MM, figures
 
 FloatArray = NDArray[np.float64]
 K_FOLDS = 10
+#: A fold whose I − Q_Fᵀ Q_F has a squared Cholesky pivot at most this holds a direction
+#: the other nodes do not constrain: its nodes are not predicted.
+MIN_PIVOT2 = 1e-12
 LOO_MAX_NODES = 60
 SEED = 0
 
@@ -126,10 +129,10 @@ def held_out_residuals(Q: FloatArray, ew: FloatArray, folds: NDArray[np.int64]) 
         idx = np.flatnonzero(folds == f)
         QF = Q[idx]
         inner = np.eye(p) - QF.T @ QF
-        factor = dense.cholesky(inner)
+        factor = dense.cholesky(inner, min_pivot2=MIN_PIVOT2)
         # Not positive definite, or a pivot near 0: the fold holds a direction no
         # other node constrains.
-        if factor is None or np.min(np.abs(np.diag(factor))) ** 2 <= 1e-12:
+        if factor is None:
             continue
         e = ew[idx]
         out[idx] = e + QF @ dense.cho_solve(factor, QF.T @ e)
@@ -264,6 +267,7 @@ def repetition_errors(measurement: Measurement, params: FitParams) -> FloatArray
 
 
 __all__ = [
+    "MIN_PIVOT2",
     "MIN_REPETITIONS",
     "CalibrationError",
     "CrossValidation",

@@ -17,12 +17,13 @@ from scipy.linalg import lapack
 FloatArray = NDArray[np.float64]
 
 
-def cholesky(a: FloatArray, lower: bool = False) -> FloatArray | None:
+def cholesky(a: FloatArray, lower: bool = False, min_pivot2: float = 0.0) -> FloatArray | None:
     """The upper Cholesky factor U (a = UᵀU; with ``lower`` the lower L, a = LLᵀ) of a
     symmetric positive definite matrix, or None where it is not positive definite
-    (LAPACK's ``potrf``)."""
+    (LAPACK's ``potrf``) or a pivot's square is at most ``min_pivot2`` (> 0: a direction
+    the matrix barely constrains)."""
     c, info = lapack.dpotrf(np.asarray(a, dtype=np.float64), lower=lower, clean=True)
-    if info != 0:
+    if info != 0 or (min_pivot2 > 0 and np.min(np.abs(np.diag(c))) ** 2 <= min_pivot2):
         return None
     return np.asarray(c)
 

@@ -78,6 +78,7 @@ from numpy.typing import NDArray
 from . import dense, kernel_calls
 from .bases import n_terms, vander2d
 from .crossval import (
+    MIN_PIVOT2,
     MIN_REPETITIONS,
     CrossValidation,
     cross_validate,
@@ -869,8 +870,8 @@ class _LeaveOut:
         b = self._rows(nodes)
         qb = self.q[b]
         inner = np.eye(self.q.shape[1]) - qb.T @ qb
-        factor = dense.cholesky(inner)
-        if factor is None or np.min(np.abs(np.diag(factor))) ** 2 <= 1e-12:  # as the CV
+        factor = dense.cholesky(inner, min_pivot2=MIN_PIVOT2)  # as the cross-validation
+        if factor is None:
             return np.full((k, 2), np.nan), np.full((k, 2), np.nan)
         x = dense.cho_solve(factor, qb.T)  # (I − Q_Sᵀ Q_S)⁻¹ Q_Sᵀ
         r = self._to_um(self.e[b] + qb @ (x @ self.e[b]), b)
