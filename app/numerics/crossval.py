@@ -13,7 +13,8 @@ so the residuals of a held-out fold F are exactly ``(I − H_FF)⁻¹ e_F`` with
 (weighted) hat matrix; for the radial model the same formula with the hat matrix
 of the Jacobian at the solution is the usual linearised leave-out (exact to first
 order in the change of the parameters). The combined and interpolation methods
-are refitted per fold.
+are refitted per fold; interp's held-out residuals also carry its cells' error between
+the nodes, which its hole filling hides (:func:`_with_cells`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from .lattice import NodeData
 from .methods import fit_model
 from .models import CalibrationModel
 from .models.base import BoolArray
+from .models.grid import GridModel
 from .models.radial import fit_radial_map
 from .params import FitParams
 from .plate import Measurement
@@ -187,7 +189,30 @@ def _refit(data: NodeData, params: FitParams) -> CrossValidation:
         model: CalibrationModel = fit_model(data.without(rows[idx], cols[idx]), params)
         fwd[idx] = (X[idx] - model.forward(U[idx]).points) * UM_PER_MM
         inv[idx] = U[idx] - model.inverse(X[idx]).points
+    if params.method == "interp":
+        full = fit_model(data, params)
+        assert isinstance(full, GridModel)
+        fwd, inv = _with_cells(full, fwd, inv, rows, cols)
     return CrossValidation(fwd, inv, rows, cols, "refit", data.shape)
+
+
+def _with_cells(
+    model: GridModel,
+    fwd: FloatArray,
+    inv: FloatArray,
+    rows: NDArray[np.int64],
+    cols: NDArray[np.int64],
+) -> tuple[FloatArray, FloatArray]:
+    """interp's held-out residuals with its cells' error between the nodes added in
+    quadrature (sign kept). A held-out node is filled by the hole filling (a cubic and its
+    neighbours' residuals), which follows the map's curvature; the cells between the
+    present nodes cut it, and no node shows that (poly3-barrel 9 × 13 read once: 1.43 µm
+    held out, 4.76 true)."""
+    out = []
+    for res, direction, unit in ((fwd, "forward", UM_PER_MM), (inv, "inverse", 1.0)):
+        cells = model.between_node_error2(direction)[rows, cols] * unit**2
+        out.append(np.copysign(np.sqrt(res**2 + cells), res))
+    return out[0], out[1]
 
 
 #: Readings a plate needs before whole repetitions are held out: with two, each fold

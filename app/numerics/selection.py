@@ -45,7 +45,7 @@ from .errors import CalibrationError, ParameterError
 from .lattice import NodeData
 from .methods import fit_model
 from .models.base import BoolArray
-from .params import FitParams
+from .params import MAX_DEGREE, FitParams
 from .plate import Measurement
 from .poly import FloatArray
 from .report import UM_PER_MM, figures
@@ -118,7 +118,10 @@ def complexity(p: FitParams, n_nodes: int) -> int:
         # A spline smooths (fewer effective parameters than values); a table does not.
         table = n_nodes if p.residual_interpolant == "spline" else 2 * n_nodes
         return base + table // (p.residual_step**2)
-    return 2 * n_nodes + 1
+    # A table of the raw readings: the same cells as a residual table through every node
+    # (k = 1), which a held-out node cannot tell it from, but cutting the whole map's
+    # curvature between the nodes, not a residual's: after every combined candidate.
+    return 2 * n_nodes + 2 * n_terms(MAX_DEGREE) + 1
 
 
 def label(p: FitParams) -> str:

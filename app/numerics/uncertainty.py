@@ -29,11 +29,11 @@ device. Per output coordinate c and plate node i,
   two degrees higher sees (the mean square of their difference at the nodes less its
   noise kσ²/n, beyond its standard error σ²√(2k)/n: k extra terms resolve a misfit they
   can follow √(n/k) times finer than the held-out residuals, whose noise fills all n
-  nodes). For a bilinear residual map through every node (combined,
-  k = 1) at most its error between the nodes estimated a posteriori (its difference from
+  nodes). For a bilinear table through every node (combined, k = 1; interp's table of the
+  readings) at most its error between the nodes estimated a posteriori (its difference from
   the bicubic spline through the same values): held-out nodes judge such a map across a
   gap of two steps, it is used across one, and the gap overstated its error 2×. For any
-  other residual map (a spline, a coarser table, interpolation) on a plate read at least
+  other residual map (a spline, a coarser table) on a plate read at least
   three times, at most what held-out readings show at full density
   (:func:`held_out_reading_error2`, less the noise term): a spline on a film scanner read
   five times was over-stated 3× by the gap.
@@ -90,6 +90,7 @@ from .errors import CalibrationError
 from .lattice import Lattice, NodeData
 from .models import CalibrationModel
 from .models.combined import CombinedModel
+from .models.grid import GridModel
 from .models.radial import fit_radial_map
 from .models.residual import ResidualTable, between_node_error2, grid_smoother, harmonic_fill
 from .params import FitParams
@@ -448,7 +449,7 @@ def uncertainty_of(
     """The uncertainty maps of a fitted calibration (see the module docstring).
 
     ``held_readings``: :func:`held_out_reading_error2` of a residual map that does not
-    reach every node bilinearly (a spline, a coarser table, interpolation) on a plate
+    reach every node bilinearly (a spline, a coarser table) on a plate
     read often enough; it bounds the model error held-out nodes show."""
     U, X, w, rows, cols = data.flat()
     fit_fwd = X - model.forward(U).points
@@ -567,8 +568,9 @@ def _nested_excess(
 
 
 def bilinear_through_every_node(model: CalibrationModel) -> bool:
-    """A combined model whose residual maps are bilinear tables at every node (k = 1)."""
-    return (
+    """A bilinear table through every node: interp's table of the readings, or a
+    combined model whose residual maps are bilinear tables at every node (k = 1)."""
+    return isinstance(model, GridModel) or (
         isinstance(model, CombinedModel)
         and isinstance(model.forward_table, ResidualTable)
         and model.forward_table.step == 1
@@ -576,11 +578,13 @@ def bilinear_through_every_node(model: CalibrationModel) -> bool:
 
 
 def _between_nodes(model: CalibrationModel, direction: str) -> FloatArray | None:
-    """(rows, cols, 2) squared error between the nodes of a bilinear residual map through
-    every node (combined, k = 1; :func:`.models.residual.between_node_error2`); None for
-    other models."""
+    """(rows, cols, 2) squared error between the nodes of a bilinear table through every
+    node (:func:`.models.residual.between_node_error2`; interp's of its readings,
+    :meth:`.models.grid.GridModel.between_node_error2`); None for other models."""
     if not bilinear_through_every_node(model):
         return None
+    if isinstance(model, GridModel):
+        return model.between_node_error2(direction)
     assert isinstance(model, CombinedModel)
     table = model.forward_table if direction == "forward" else model.inverse_table
     assert isinstance(table, ResidualTable)

@@ -73,17 +73,103 @@ def test_forward_of_the_measured_nodes_is_the_plate(clean_scanner) -> None:
     assert_allclose(res.points, clean_scanner.plate.ideal_nodes().reshape(-1, 2), atol=1e-11)
 
 
-def test_missing_nodes_are_filled_by_a_polynomial_and_flagged(clean_scanner) -> None:
+def _cubic_fit(x: np.ndarray, u: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """An independent least-squares cubic in raw monomials of centred, scaled inputs."""
+    c, s = x.mean(axis=0), np.abs(x - x.mean(axis=0)).max(axis=0)
+
+    def design(p: np.ndarray) -> np.ndarray:
+        a, b = ((p - c) / s).T
+        return np.stack([a**i * b**j for i in range(4) for j in range(4 - i)], axis=1)
+
+    coef, *_ = np.linalg.lstsq(design(x), u, rcond=None)
+    return design(at) @ coef
+
+
+def test_missing_nodes_are_filled_by_a_polynomial_and_its_residuals_and_flagged(
+    clean_scanner,
+) -> None:
     plate = clean_scanner.plate
     samples = np.array(clean_scanner.measurement.samples)
     samples[:, 3, 4] = np.nan
     samples[:, 0, 0] = np.nan
-    model = fit_grid(NodeData.of_measurement(Measurement(plate, samples)))
+    data = NodeData.of_measurement(Measurement(plate, samples))
+    model = fit_grid(data)
     assert model.filled[3, 4] and model.filled[0, 0] and model.filled.sum() == 2
+    # The cubic (inverse, plate → device) plus the residuals of the measured neighbours
+    # carried in: at an interior hole the mean of its four, at a corner of its two.
+    ideal = plate.ideal_nodes()
+    valid = data.valid
+    trend = _cubic_fit(ideal[valid], data.measured[valid], ideal.reshape(-1, 2)).reshape(
+        ideal.shape
+    )
+    res = data.measured - trend
+    interior = trend[3, 4] + (res[2, 4] + res[4, 4] + res[3, 3] + res[3, 5]) / 4
+    corner = trend[0, 0] + (res[0, 1] + res[1, 0]) / 2
+    assert_allclose(model.table[3, 4], interior, rtol=0, atol=1e-7)
+    assert_allclose(model.table[0, 0], corner, rtol=0, atol=1e-7)
+    # The film scanner's ripple is carried in: closer to the truth than the cubic alone.
     truth = clean_scanner.true_uv
-    # A smooth distortion: the degree-3 fill is within a few µm (counts) of the truth.
-    assert np.abs(model.table[3, 4] - truth[3, 4]).max() < 5.0
+    assert np.abs(model.table[3, 4] - truth[3, 4]).max() < np.abs(trend[3, 4] - truth[3, 4]).max()
     assert np.isfinite(model.table).all()
+
+
+#: A map bent along x only: u = 1000 x + c x² counts, v = 1000 y; bilinear cells of
+#: step h miss c h² s (1 − s) of u, mean square c² h⁴ / 30 over every cell.
+BEND = 0.5
+
+
+def _bent_plate(reps: int = 1) -> Measurement:
+    plate = Plate(7, 9, 10.0, 10.0)
+    x, y = np.moveaxis(plate.ideal_nodes(), -1, 0)
+    uv = np.stack([1000.0 * x + BEND * x**2, 1000.0 * y], axis=-1)
+    return Measurement(plate, np.broadcast_to(uv, (reps, *uv.shape)).copy())
+
+
+def test_the_error_between_the_nodes_is_the_curvature_the_cells_cut() -> None:
+    model = fit_grid(NodeData.of_measurement(_bent_plate()))
+    cells = BEND**2 * 10.0**4 / 30.0
+    inverse = model.between_node_error2("inverse")
+    assert_allclose(inverse[..., 0], cells, rtol=1e-9)
+    assert_allclose(inverse[..., 1], 0.0, atol=1e-9 * cells)
+    # Forward, in plate mm²: through the slope dx/du = 1 / (1000 + 2 c x) at each node
+    # (the locator's, a cubic fit of x(u): 1.6e-4 off at the edges).
+    x = model.lattice.nodes()[..., 0]
+    assert_allclose(
+        model.between_node_error2("forward")[..., 0], cells / (1000 + 2 * BEND * x) ** 2, rtol=1e-3
+    )
+
+
+def test_a_held_out_node_carries_the_error_of_the_cells() -> None:
+    """Leave-one-out of interp fills the held-out node from the cubic and its neighbours'
+    residuals — exact on this quadratic map — but the cells between the present nodes
+    cut its curvature: the held-out residual carries that error (a smooth 17 × 17 plate
+    read once had interp held out as low as poly 3, 1.38 µm, with 0.91 µm true error
+    against poly 3's 0.33, and auto picked it)."""
+    from app.numerics.crossval import cross_validate
+    from app.numerics.params import FitParams
+
+    cv = cross_validate(NodeData.of_measurement(_bent_plate()), FitParams(method="interp"))
+    assert_allclose(np.abs(cv.inverse[:, 0]), np.sqrt(BEND**2 * 10.0**4 / 30.0), rtol=1e-6)
+    assert_allclose(cv.inverse[:, 1], 0.0, atol=1e-6)
+
+
+def test_interp_held_out_is_honest_on_a_curved_map() -> None:
+    """On a barrel lens the held-out figure of interp is near its true error between the
+    nodes (it was a third of it: the hole-filling cubic's, 1.43 against 4.76 µm)."""
+    from app.numerics.crossval import cross_validate
+    from app.numerics.params import FitParams
+    from app.numerics.simulate import SimulatedDevice, camera_plate, simulate_plate
+
+    plate = camera_plate(9, 13)
+    device = SimulatedDevice.camera_lens("poly3-barrel", plate)
+    sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=3)
+    data = NodeData.of_measurement(sim.measurement)
+    cv = cross_validate(data, FitParams(method="interp"))
+    held_out = float(np.sqrt(np.mean(np.sum(cv.forward**2, axis=1))))
+    xy = points_on_plate(plate, 20_000, seed=0)
+    err = (fit_grid(data).forward(device.distort(xy)).points - xy) * 1e3
+    true = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+    assert 0.9 * true < held_out < 1.5 * true  # measured 5.21 against 4.57 µm
 
 
 def test_points_outside_are_extrapolated_and_flagged(scanner) -> None:

@@ -42,6 +42,11 @@ CASES = [
     ("lens", camera_plate(5, 7), 1, {"method": "auto"}),
     ("lens", camera_plate(9, 13), 1, {"method": "radial"}),
     ("lens", camera_plate(13, 19), 3, {"method": "combined", "residual_interpolant": "spline"}),
+    # interp: its cells' error between the nodes (RMS ratio 1.5 on the scanner, 4.4 on the
+    # lens while it counted only what held-out readings show at the nodes)
+    ("scanner", Plate(13, 20, 10.0, 10.0), 5, {"method": "interp"}),
+    ("lens", camera_plate(9, 13), 5, {"method": "interp"}),
+    ("lens", camera_plate(9, 13), 1, {"method": "interp"}),
 ]
 
 

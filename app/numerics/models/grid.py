@@ -22,6 +22,7 @@ from .base import (
     TransformResult,
     freeze,
 )
+from .residual import ResidualTable, between_node_error2, harmonic_fill
 
 
 def _fill_degree(rows: NDArray[np.int64], cols: NDArray[np.int64], n: int) -> int:
@@ -34,6 +35,24 @@ def _fill_degree(rows: NDArray[np.int64], cols: NDArray[np.int64], n: int) -> in
         ):
             return deg
     raise EstimationError("interpolation needs measured nodes in at least 2 rows and 2 columns")
+
+
+def fill_holes(table: FloatArray, valid: BoolArray, trend: FloatArray) -> FloatArray:
+    """(rows, cols, 2) ``table`` with its missing nodes set to the low-degree ``trend``
+    plus the membrane's harmonic fill of the trend's residuals at the measured nodes.
+
+    The trend alone leaves a step at a hole's rim where the device departs from it
+    (a ripple, a local warp): the interpolation through every node would jump there.
+    Carried in from the neighbours, the residual joins the hole to its rim — and a
+    held-out node is judged by the cells around it, which the table uses between the
+    nodes, not by the polynomial (its cross-validated figure was the polynomial's:
+    on a smooth 17 × 17 plate read once, 1.38 µm held out as poly 3, 0.91 µm true
+    against poly 3's 0.33)."""
+    out = np.array(table)
+    for c in range(2):
+        residual = np.where(valid, table[..., c] - trend[..., c], 0.0)
+        out[..., c] = trend[..., c] + harmonic_fill(residual, valid)
+    return out
 
 
 def _folded_cells(table: FloatArray) -> tuple[BoolArray, float]:
@@ -97,6 +116,21 @@ class GridModel(CalibrationModel):
         """[row, col] of every cell whose bilinear map folds (cell (i, j) spans nodes i…i+1)."""
         return np.argwhere(self._folded).tolist()
 
+    def between_node_error2(self, direction: str) -> FloatArray:
+        """(rows, cols, 2) mean squared error of the cells around each node between the
+        nodes (:func:`.residual.between_node_error2` of the readings' table): the whole
+        map's curvature the bilinear cells cut, which no node shows. Device units² for
+        the inverse; plate mm² for the forward, through the locator's slope at the node."""
+        rows, cols = self.table.shape[:2]
+        readings = ResidualTable(
+            1, np.arange(cols, dtype=float), np.arange(rows, dtype=float), self.table, self.filled
+        )
+        err = between_node_error2(readings)
+        if direction == "inverse":
+            return err
+        jac = self.locator.jacobian(self.table.reshape(-1, 2)).reshape(rows, cols, 2, 2)
+        return np.asarray(np.einsum("rsck,rsk->rsc", jac**2, err))
+
     def _forward(self, pts: FloatArray) -> TransformResult:
         out, ood, bad = kernel_calls.grid_forward(
             pts, self.locator, self.lattice, self._cells, self._folded, tol=CELL_TOL
@@ -144,7 +178,8 @@ class GridModel(CalibrationModel):
 
 
 def fit_grid(data: NodeData, inverse_mode: str = "fit") -> GridModel:
-    """Tabulate the measured nodes, filling holes from a low-degree inverse polynomial."""
+    """Tabulate the measured nodes, filling holes from a low-degree inverse polynomial
+    and the membrane's harmonic fill of its residuals (:func:`fill_holes`)."""
     U, X, w, rows, cols = data.flat()
     deg = _fill_degree(rows, cols, U.shape[0])
     table = np.array(data.measured)
@@ -160,7 +195,9 @@ def fit_grid(data: NodeData, inverse_mode: str = "fit") -> GridModel:
             index_cols=cols,
             what="interpolation hole filling",
         )
-        table[filled] = inv.poly(data.lattice.nodes()[filled])
+        nodes = data.lattice.nodes()
+        trend = inv.poly(nodes.reshape(-1, 2)).reshape(nodes.shape)
+        table = fill_holes(table, data.valid, trend)
     all_U = table.reshape(-1, 2)
     all_X = data.lattice.nodes().reshape(-1, 2)
     r_all, c_all = np.divmod(np.arange(all_U.shape[0]), data.lattice.cols)
