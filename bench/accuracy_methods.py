@@ -87,6 +87,12 @@ OURS: dict[str, dict[str, Any]] = {
         "combined_base": "radial",
         "residual_interpolant": "spline",
     },
+    "combined 3 tps": {"method": "combined", "degree": 3, "residual_interpolant": "tps"},
+    "combined radial tps": {
+        "method": "combined",
+        "combined_base": "radial",
+        "residual_interpolant": "tps",
+    },
 }
 
 

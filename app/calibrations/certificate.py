@@ -291,7 +291,14 @@ def method_text(method: str, params: Mapping[str, Any]) -> str:
         text += " + tangential" if params.get("tangential") else ""
     if method == "combined":
         interpolant = params.get("residual_interpolant") or "bilinear"
-        text += f", {interpolant} residual map every {params.get('residual_step', 1)} nodes"
+        if interpolant == "bilinear":
+            text += f", bilinear residual map every {params.get('residual_step', 1)} nodes"
+        else:
+            text += (
+                ", thin-plate spline residual map through every node"
+                if interpolant == "tps"
+                else ", smoothing spline residual map at every node"
+            )
     return text
 
 

@@ -32,9 +32,9 @@ from .stability import linnik_test
 from .uncertainty import (
     ALPHA,
     Outlier,
-    bilinear_through_every_node,
     find_outliers,
     held_out_reading_error2,
+    interpolates_every_node,
     reading_noise,
     reference_params,
     smoothing_scope,
@@ -179,7 +179,7 @@ def _fit(
     if isinstance(cv, CrossValidation):
         noise, source = reading_noise(measurement, data, _own_residuals(model, data))
         held = None
-        if params.method == "combined" and not bilinear_through_every_node(model):
+        if params.method == "combined" and not interpolates_every_node(model):
             held = held_out_reading_error2(measurement, data, params, noise)
         model = model.with_uncertainty(uncertainty_of(model, data, params, cv, noise, source, held))
 

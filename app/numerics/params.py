@@ -18,7 +18,7 @@ Method = Literal["poly", "interp", "combined", "radial", "auto"]
 Basis = Literal["monomial", "chebyshev", "legendre", "orthogonal"]
 ResidualValues = Literal["nodes", "lsq"]
 CombinedBase = Literal["poly", "radial"]
-ResidualInterpolant = Literal["bilinear", "spline"]
+ResidualInterpolant = Literal["bilinear", "spline", "tps"]
 InverseMode = Literal["fit", "exact"]
 Extrapolation = Literal["flag", "nan", "error"]
 
@@ -108,15 +108,22 @@ class FitParams:
                 "max_outlier_fraction",
             )
         _check_choice("combined_base", self.combined_base, ("poly", "radial"))
-        _check_choice("residual_interpolant", self.residual_interpolant, ("bilinear", "spline"))
+        _check_choice(
+            "residual_interpolant", self.residual_interpolant, ("bilinear", "spline", "tps")
+        )
         if (
             self.method == "combined"
-            and self.residual_interpolant == "spline"
+            and self.residual_interpolant in ("spline", "tps")
             and self.residual_step != 1
         ):
+            what = (
+                "the spline takes every node and chooses its own smoothing"
+                if self.residual_interpolant == "spline"
+                else "the thin-plate spline passes through every node"
+            )
             raise ParameterError(
-                "residual_step must be 1 with residual_interpolant 'spline' (the spline "
-                f"takes every node and chooses its own smoothing), got {self.residual_step}",
+                f"residual_step must be 1 with residual_interpolant "
+                f"'{self.residual_interpolant}' ({what}), got {self.residual_step}",
                 "residual_step",
             )
 

@@ -17,10 +17,10 @@ makes every map fill that gap equally badly. Among those within that check's
 standard error of its best — or among all tied candidates on a plate read once —
 the simplest wins (:func:`complexity`: the number of fitted parameters, then the
 order listed), so the choice is deterministic and never rewards a flexible model
-for noise — except that on a plate read once or twice a tied bilinear residual table
-through every node whose held-out node error is below the simplest global model's
-wins over it (:func:`_simplest_by_nodes`: a node fold overstates such a table's error
-at full density).
+for noise — except that on a plate read once or twice the lowest of the tied residual
+maps through every node (a bilinear table at k = 1, the thin-plate spline) whose
+held-out node error is below the simplest global model's wins over it
+(:func:`_simplest_by_nodes`: a node fold overstates such a map's error at full density).
 """
 
 from __future__ import annotations
@@ -75,21 +75,25 @@ TIE_RULE = (
     "their alternatives differing only in the residual map, the 2 % of nodes where "
     "they disagree most left out; candidates within its standard error of it are "
     "tied again), and the simplest of those wins; on a plate read once or twice, the "
-    "simplest tied candidate wins, unless it is a global model (poly, radial) and a "
-    "tied bilinear residual table through every node (k=1) has a lower held-out error "
-    "(a held-out node judges such a table across a two-step gap, where it is used "
-    "across one), then the simplest such table"
+    "simplest tied candidate wins, unless it is a global model (poly, radial) and "
+    "tied residual maps through every node (a bilinear table at k=1, the thin-plate "
+    "spline) have lower held-out errors (a held-out node judges such a map across a "
+    "two-step gap, where it is used across one), then the lowest of those"
 )
 
 
 def default_candidates() -> list[dict[str, Any]]:
     """poly 1–7; radial 1–4 terms with and without tangential terms; combined on
     polynomials of degree 2–4 and on the radial model, each with a bilinear and a
-    spline residual; interpolation."""
+    spline residual, and on poly 3 and the radial model with the thin-plate map
+    (refused on plates above its node limit: the row says so); interpolation."""
     combined = [
         {"method": "combined", "combined_base": base, "degree": d, "residual_interpolant": ri}
         for base, d in (("poly", 2), ("poly", 3), ("poly", 4), ("radial", 3))
         for ri in ("spline", "bilinear")
+    ] + [
+        {"method": "combined", "combined_base": base, "degree": 3, "residual_interpolant": "tps"}
+        for base in ("poly", "radial")
     ]
     for c in combined:
         if c["combined_base"] == "radial":
@@ -115,7 +119,8 @@ def complexity(p: FitParams, n_nodes: int) -> int:
         return radial
     if p.method == "combined":
         base = radial if p.combined_base == "radial" else 2 * n_terms(p.degree)
-        # A spline smooths (fewer effective parameters than values); a table does not.
+        # A spline smooths (fewer effective parameters than values); a table or the
+        # interpolating thin-plate spline does not.
         table = n_nodes if p.residual_interpolant == "spline" else 2 * n_nodes
         return base + table // (p.residual_step**2)
     # A table of the raw readings: the same cells as a residual table through every node
@@ -137,6 +142,8 @@ def label(p: FitParams) -> str:
         )
         if p.residual_interpolant == "spline":
             return f"combined {base} + spline"
+        if p.residual_interpolant == "tps":
+            return f"combined {base} + thin-plate"
         return f"combined {base} (k={p.residual_step}, {p.residual_values})"
     return f"poly degree {p.degree}"
 
@@ -252,33 +259,34 @@ def _simplest(rows: list[dict[str, Any]], among: list[int]) -> int:
 
 
 def _is_node_table(row: dict[str, Any]) -> bool:
-    """A residual map through every node: combined with a bilinear table, k = 1.
+    """A residual map through every node: combined with a bilinear table, k = 1, or
+    with the interpolating thin-plate spline.
 
-    Not a spline: it smooths, and where it smooths the residuals away it is its base
-    model, whose held-out figure it can undercut by chance. Not k > 1: a held-out node
-    leaves no gap in a coarser table. Not interp: its held-out node is filled by its
-    hole-filling polynomial, not by its cells, so its node figure does not overstate
-    its error (on a strongly curved map it understates it)."""
+    Not a smoothing spline: where it smooths the residuals away it is its base model,
+    whose held-out figure it can undercut by chance. Not k > 1: a held-out node leaves
+    no gap in a coarser table. Not interp: a table of the raw readings, cutting the whole
+    map's curvature between the nodes (its held-out figure adds that error)."""
     p = row["params"]
-    return bool(
-        p["method"] == "combined"
-        and p.get("residual_interpolant") == "bilinear"
-        and p.get("residual_step") == 1
-    )
+    if p["method"] != "combined":
+        return False
+    if p.get("residual_interpolant") == "tps":
+        return True
+    return bool(p.get("residual_interpolant") == "bilinear" and p.get("residual_step") == 1)
 
 
 def _simplest_by_nodes(rows: list[dict[str, Any]], tied: list[int]) -> int:
-    """The simplest tied candidate — unless it is a global model (poly, radial) and a
-    tied residual table through every node has the lower held-out node error, then the
-    simplest such table.
+    """The simplest tied candidate — unless it is a global model (poly, radial) and
+    tied residual maps through every node have lower held-out node errors, then the
+    lowest of those.
 
     A node fold judges a global model at practically its own density (p parameters,
-    n ≫ p nodes), but a table through every node across the two-step gap the held-out
+    n ≫ p nodes), but a map through every node across the two-step gap the held-out
     node leaves, where it will be used across one step: its node figure overstates its
-    error at full density. A table that is nevertheless lower is the better at full
+    error at full density. A map that is nevertheless lower is the better at full
     density; on a white-noise residual its held-out error exceeds a correct global
     model's (it adds its neighbours' noise to the held-out node's), so the rule does
-    not reward a table for noise."""
+    not reward such a map for noise. Among such maps (the same complexity, the same
+    gap) the held-out figure decides."""
     simplest = _simplest(rows, tied)
     if rows[simplest]["params"]["method"] not in ("poly", "radial"):
         return simplest
@@ -287,7 +295,7 @@ def _simplest_by_nodes(rows: list[dict[str, Any]], tied: list[int]) -> int:
         return float(rows[i]["cv"]["forward"]["s_R"])
 
     lower = [i for i in tied if _is_node_table(rows[i]) and s_r(i) < s_r(simplest)]
-    return _simplest(rows, lower) if lower else simplest
+    return min(lower, key=lambda i: (s_r(i), i)) if lower else simplest
 
 
 def _tie_break(

@@ -92,7 +92,14 @@ from .models import CalibrationModel
 from .models.combined import CombinedModel
 from .models.grid import GridModel
 from .models.radial import fit_radial_map
-from .models.residual import ResidualTable, between_node_error2, grid_smoother, harmonic_fill
+from .models.residual import (
+    PatchTable,
+    ResidualTable,
+    between_node_error2,
+    grid_smoother,
+    harmonic_fill,
+    interpolant_error2,
+)
 from .params import FitParams
 from .plate import Measurement
 from .poly import Window, fit_poly
@@ -567,27 +574,31 @@ def _nested_excess(
     return np.asarray(np.maximum(0.0, mean_sq - noise * k / n - se))
 
 
-def bilinear_through_every_node(model: CalibrationModel) -> bool:
-    """A bilinear table through every node: interp's table of the readings, or a
-    combined model whose residual maps are bilinear tables at every node (k = 1)."""
-    return isinstance(model, GridModel) or (
-        isinstance(model, CombinedModel)
-        and isinstance(model.forward_table, ResidualTable)
-        and model.forward_table.step == 1
-    )
+def interpolates_every_node(model: CalibrationModel) -> bool:
+    """A map through every node: interp's table of the readings, or a combined model
+    whose residual maps are bilinear tables at every node (k = 1) or thin-plate splines."""
+    if isinstance(model, GridModel):
+        return True
+    if not isinstance(model, CombinedModel):
+        return False
+    table = model.forward_table
+    return model.interpolant == "tps" or (isinstance(table, ResidualTable) and table.step == 1)
 
 
 def _between_nodes(model: CalibrationModel, direction: str) -> FloatArray | None:
-    """(rows, cols, 2) squared error between the nodes of a bilinear table through every
-    node (:func:`.models.residual.between_node_error2`; interp's of its readings,
-    :meth:`.models.grid.GridModel.between_node_error2`); None for other models."""
-    if not bilinear_through_every_node(model):
+    """(rows, cols, 2) squared error between the nodes of a map through every node
+    (:func:`.models.residual.between_node_error2` of a bilinear table;
+    :meth:`.models.grid.GridModel.between_node_error2` of interp's readings;
+    :func:`.models.residual.interpolant_error2` of a thin-plate map); None for other
+    models."""
+    if not interpolates_every_node(model):
         return None
     if isinstance(model, GridModel):
         return model.between_node_error2(direction)
     assert isinstance(model, CombinedModel)
     table = model.forward_table if direction == "forward" else model.inverse_table
-    assert isinstance(table, ResidualTable)
+    if isinstance(table, PatchTable):
+        return interpolant_error2(table, model.lattice)
     return between_node_error2(table)
 
 

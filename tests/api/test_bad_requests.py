@@ -222,6 +222,34 @@ CASES: list[tuple[str, str, str, Any, str, int, str]] = [
         "degree must be between 1 and 7, got 9",
     ),
     (
+        "thin-plate residual map on a coarser table",
+        "post",
+        "/v1/devices/{d}/calibrations",
+        lambda w: {
+            "json": {
+                "grid_id": w.grid,
+                "params": {
+                    "method": "combined",
+                    "residual_interpolant": "tps",
+                    "residual_step": 3,
+                },
+            }
+        },
+        "operator",
+        422,
+        "residual_step must be 1 with residual_interpolant 'tps' (the thin-plate spline "
+        "passes through every node), got 3",
+    ),
+    (
+        "unknown residual interpolant",
+        "post",
+        "/v1/devices/{d}/calibrations",
+        lambda w: {"json": {"grid_id": w.grid, "params": {"residual_interpolant": "rbf"}}},
+        "operator",
+        422,
+        "residual_interpolant must be one of 'bilinear', 'spline', 'tps', got 'rbf'",
+    ),
+    (
         "unknown fit parameter",
         "post",
         "/v1/devices/{d}/calibrations",

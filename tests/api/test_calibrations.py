@@ -218,3 +218,29 @@ def test_auto_on_a_three_row_plate(client: TestClient, keys: Keys) -> None:
     rows = full.json()["report"]["selection"]["candidates"]
     spline = [r for r in rows if r["params"].get("residual_interpolant") == "spline"]
     assert any(r["error"] is None for r in spline)
+
+
+def test_a_thin_plate_residual_map_over_http(client: TestClient, keys: Keys) -> None:
+    """combined with residual_interpolant tps: fitted and stored as the core's fit (its
+    transforms: tests/api/test_transforms.py); a plate above its node limit is refused
+    with the numbers (422)."""
+    device = make_device(client)
+    grid = upload(client, device, params={"fit": "false"})["grid"]["id"]
+    params = {"method": "combined", "residual_interpolant": "tps"}
+    cal = fit_calibration(client, device, grid, keys.operator, params=params)
+    expected = fit(simulated(), FitParams.resolve(overrides=params))
+    assert cal["params"]["residual_interpolant"] == "tps"
+    assert cal["summary"] == expected.summary
+    big = upload(
+        client, device, simulated(rows=31, cols=41, repetitions=1), params={"fit": "false"}
+    )
+    r = client.post(
+        f"/v1/devices/{device}/calibrations",
+        json={"grid_id": big["grid"]["id"], "params": params},
+        headers=keys.operator,
+    )
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"] == (
+        "a thin-plate residual map takes at most 1200 nodes (its dense solve grows as n³), "
+        "the plate has 1271: use residual_interpolant 'spline'"
+    )

@@ -20,6 +20,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     "poly": {"method": "poly", "degree": 4},
     "interp": {"method": "interp"},
     "combined": {"method": "combined", "degree": 3},
+    "thin-plate": {"method": "combined", "residual_interpolant": "tps"},
 }
 RNG = np.random.default_rng(0)
 # The simulated scanner reports counts, about 1000 per mm around (100000, 100000); the

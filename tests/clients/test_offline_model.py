@@ -47,6 +47,7 @@ CASES: list[dict[str, Any]] = [
     {"method": "combined", "degree": 3},
     {"method": "combined", "degree": 2, "residual_step": 3},
     {"method": "combined", "degree": 3, "residual_values": "nodes", "basis": "chebyshev"},
+    {"method": "combined", "degree": 3, "residual_interpolant": "tps"},
 ]
 
 
@@ -75,6 +76,8 @@ LENS_CASES: list[dict[str, Any]] = [
     {"method": "combined", "combined_base": "radial"},
     {"method": "combined", "degree": 3, "residual_interpolant": "spline"},
     {"method": "combined", "combined_base": "radial", "residual_interpolant": "spline"},
+    {"method": "combined", "degree": 3, "residual_interpolant": "tps"},
+    {"method": "combined", "combined_base": "radial", "residual_interpolant": "tps"},
 ]
 
 
@@ -164,5 +167,5 @@ def test_where_the_forward_table_is_read_is_checked() -> None:
         load_model({**spline, "forward_table_at": "lattice"})
     _, bilinear = exported({"method": "combined", "degree": 3})
     assert bilinear["forward_table_at"] == "ideal"
-    with pytest.raises(ModelFormatError, match="for a spline, 'base'; got 'base'"):
+    with pytest.raises(ModelFormatError, match="for patches, 'base'; got 'base'"):
         load_model({**bilinear, "forward_table_at": "base"})

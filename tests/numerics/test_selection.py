@@ -237,9 +237,13 @@ def test_on_a_repeated_plate_the_repetitions_break_ties() -> None:
         assert alternatives == {
             "combined degree 3 + spline": "combined degree 3 (k=1, lsq)",
             "combined radial 3+t + spline": "combined radial 3+t (k=1, lsq)",
+            "combined radial 3+t + thin-plate": "combined radial 3+t (k=1, lsq)",
         }
         assert set(alternatives.values()) <= tied_labels
-        assert not tied_labels & set(alternatives)
+        # tied ones beyond the 8 checked (the lowest held out) are checked as alternatives
+        checked = [r for r in tied if "map_alternative_of" not in r.get("repetition_check", {})]
+        assert len(checked) == min(len(tied), 8)
+        assert tied_labels & set(alternatives) == {"combined radial 3+t + thin-plate"}
     chosen, err5 = errors[5]
     assert (chosen.method, chosen.residual_interpolant) == ("combined", "spline")
     assert err5 < 0.9  # measured 0.82 µm (1.06 with the tied bilinear table)
@@ -254,10 +258,9 @@ TABLE = {"method": "combined", "residual_interpolant": "bilinear", "residual_ste
 
 
 def test_read_once_a_tied_node_table_below_the_simplest_global_model_wins() -> None:
-    """Node folds judge a table through every node across a two-step gap: tied with a
-    global model and lower even so, the table wins (the simplest of such tables);
-    otherwise, and where the simplest is a residual map itself, the simplest tied
-    candidate."""
+    """Node folds judge a map through every node across a two-step gap: tied with a
+    global model and lower even so, the map wins (the lowest of such maps); otherwise,
+    and where the simplest is a residual map itself, the simplest tied candidate."""
     rows = [
         _row({"method": "radial"}, 2.83, 9),
         _row({"method": "poly"}, 2.80, 20),
@@ -267,15 +270,18 @@ def test_read_once_a_tied_node_table_below_the_simplest_global_model_wins() -> N
         _row({"method": "interp"}, 2.50, 163),
         _row({**TABLE, "residual_step": 2}, 2.50, 60),
         _row({**TABLE, "residual_interpolant": "spline"}, 2.95, 48),
+        _row({"method": "combined", "residual_interpolant": "tps"}, 2.66, 182),
     ]
-    assert _simplest_by_nodes(rows, [0, 1, 2, 3]) == 3  # both below 2.83: 175 < 182
+    assert _simplest_by_nodes(rows, [0, 1, 2, 3]) == 2  # both below 2.83: 2.74 < 2.79
     assert _simplest_by_nodes(rows, [0, 1, 2]) == 2
     assert _simplest_by_nodes(rows, [1, 2]) == 2
     assert _simplest_by_nodes(rows, [1, 3]) == 3
+    assert _simplest_by_nodes(rows, [0, 2, 3, 8]) == 8  # the thin-plate map: 2.66
+    assert _simplest_by_nodes(rows, [1, 8]) == 8
     assert _simplest_by_nodes(rows, [2, 3, 7]) == 7  # the simplest is a map: it stands
-    # Neither a spline (it may smooth the residuals away and undercut its base by
-    # chance), nor a coarser table (a held-out node leaves no gap in it), nor interp
-    # (its held-out node is its hole-filling polynomial's): the simplest stands.
+    # Neither a smoothing spline (it may smooth the residuals away and undercut its
+    # base by chance), nor a coarser table (a held-out node leaves no gap in it), nor
+    # interp (a table of the raw readings): the simplest stands.
     assert _simplest_by_nodes(rows, [0, 4]) == 0
     assert _simplest_by_nodes(rows, [0, 5]) == 0
     assert _simplest_by_nodes(rows, [1, 6]) == 1
@@ -284,20 +290,21 @@ def test_read_once_a_tied_node_table_below_the_simplest_global_model_wins() -> N
 
 
 def test_film_scanner_read_once_takes_the_residual_map_node_folds_rank_lower() -> None:
-    """Film scanner 9 × 9 read once (seed 10): radial 1 (2.83 µm held out, the simplest)
-    ties with the bilinear table on poly 3 (2.74 µm); at full density the table is at
-    1.41 µm true error against radial 1's 2.42 (scipy's thin-plate spline: 1.32)."""
+    """Film scanner 9 × 9 read once (seed 10): radial 2 (2.75 µm held out) ties with
+    the maps through every node on poly 3, the thin-plate spline (2.66 µm) and the
+    bilinear table (2.74 µm); at full density the thin-plate map is at 1.33 µm true
+    error, the table at 1.41, radial 2 at 2.40 (scipy's thin-plate spline: 1.32)."""
     plate = Plate(9, 9, 20.0, 20.0)
     device = SimulatedDevice.film_scanner(plate)
     sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=10)
     result = fit(sim.measurement, FitParams(method="auto"))
     rows = {r["label"]: r for r in result.report["selection"]["candidates"]}
-    assert rows["radial 1 terms"]["tied_with_best"]
+    assert rows["radial 2 terms"]["tied_with_best"]
     assert rows["combined degree 3 (k=1, lsq)"]["tied_with_best"]
-    assert result.report["selection"]["best"]["label"] == "combined degree 3 (k=1, lsq)"
+    assert result.report["selection"]["best"]["label"] == "combined degree 3 + thin-plate"
     xy = points_on_plate(plate, 20_000, seed=2)
     err = np.hypot(*(result.model.forward(device.distort(xy)).points - xy).T) * 1e3
-    assert float(np.sqrt(np.mean(err**2))) < 1.5
+    assert float(np.sqrt(np.mean(err**2))) < 1.36
 
 
 def test_two_readings_do_not_break_ties() -> None:

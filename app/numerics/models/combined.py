@@ -45,6 +45,7 @@ from .residual import (
     curvature_bound,
     spline_table,
 )
+from .thinplate import TPS_LABEL, tps_table
 
 BaseMap = Poly2D | RadialMap
 ResidualMap = ResidualTable | PatchTable
@@ -150,7 +151,10 @@ class CombinedModel(CalibrationModel):
 
     @property
     def interpolant(self) -> str:
-        return "bilinear" if isinstance(self.forward_table, ResidualTable) else "spline"
+        table = self.forward_table
+        if isinstance(table, ResidualTable):
+            return "bilinear"
+        return "tps" if (table.smoothing or {}).get("interpolant") == TPS_LABEL else "spline"
 
     @property
     def _dom_tol(self) -> float:
@@ -257,7 +261,7 @@ class CombinedModel(CalibrationModel):
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CombinedModel:
         table: type[ResidualTable] | type[PatchTable] = (
-            PatchTable if d.get("residual_interpolant") == "spline" else ResidualTable
+            PatchTable if d.get("residual_interpolant") in ("spline", "tps") else ResidualTable
         )
         return cls(
             Lattice.from_dict(d["lattice"]),
@@ -332,8 +336,12 @@ def fit_combined(
     ires[valid] = U - inv(X)
     ftab: ResidualMap
     itab: ResidualMap
-    on_base = interpolant == "spline"
-    if on_base:
+    on_base = interpolant in ("spline", "tps")
+    if interpolant == "tps":
+        # through the base images b_j = B(u_j), where x = b + S(b) reads it
+        ftab = tps_table(data.lattice, fwd(U), X - fwd(U))
+        itab = tps_table(data.lattice, X, U - inv(X))
+    elif on_base:
         fnoise, inoise = _residual_noise(data, fwd, U)
         ftab = spline_table(data.lattice, valid, fres, fnoise, on_base_image=True)
         itab = spline_table(data.lattice, valid, ires, inoise)

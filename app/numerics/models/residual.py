@@ -657,7 +657,25 @@ def between_node_error2(table: ResidualTable) -> FloatArray:
     order for a field the lattice resolves (the bicubic's own error is of higher order);
     each node gets the mean of its cells. (Held-out nodes judge such a map across a gap
     of two steps, where it is used across one.)"""
-    diff = _bicubic(table.values) - PatchTable.of_bilinear(table).coef  # (ny-1, nx-1, 32)
+    return _cells_against_bicubic(table.values, PatchTable.of_bilinear(table).coef)
+
+
+def interpolant_error2(table: PatchTable, lattice: Lattice) -> FloatArray:
+    """(rows, cols, 2) mean squared error between the nodes of an interpolating patch
+    table at every node (the thin-plate spline), estimated as its mean square difference
+    over each cell from the bicubic spline through the same node values: two
+    interpolants of the same values differ by about what either misses (a field the
+    lattice resolves: both little; structure near two steps: both much, differently)."""
+    nodes = np.ascontiguousarray(lattice.nodes().reshape(-1, 2))
+    values = np.zeros_like(nodes)
+    table.add_to(lattice, nodes, values)
+    return _cells_against_bicubic(values.reshape(lattice.rows, lattice.cols, 2), table.coef)
+
+
+def _cells_against_bicubic(values: FloatArray, coef: FloatArray) -> FloatArray:
+    """(rows, cols, 2) per node the mean over its cells of the mean square difference of
+    the patches ``coef`` from the bicubic spline through the node ``values``."""
+    diff = _bicubic(values) - coef  # (ny-1, nx-1, 32)
     gram = _cell_gram()
     cells = np.stack(
         [
@@ -671,7 +689,7 @@ def between_node_error2(table: ResidualTable) -> FloatArray:
         ],
         axis=-1,
     )
-    rows, cols = table.values.shape[:2]
+    rows, cols = values.shape[:2]
     total = np.zeros((rows, cols, 2))
     count = np.zeros((rows, cols, 1))
     for di in (0, 1):

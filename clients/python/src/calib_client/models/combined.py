@@ -2,7 +2,8 @@
 
 The base is a polynomial (``"base": "poly"``, the 1986 method) or a Brown–Conrady
 map (``"radial"``); the residual maps are bilinear tables every k nodes
-(``"residual_interpolant": "bilinear"``) or bicubic patches (``"spline"``).
+(``"residual_interpolant": "bilinear"``) or bicubic patches (``"spline"``, and
+``"tps"``: the thin-plate spline tabulated as the same patches).
 Forward: x = B(u) + D(x), solved by fixed-point iteration from x = B(u), or — where
 ``"forward_table_at"`` is ``"base"`` (the service's splines) — x = b + S(b) with
 b = B(u). Inverse: u = B'(x) + E(x); exact inverse: Newton on B(u) = x − D(x) from
@@ -101,16 +102,17 @@ def build(d: dict[str, Any], solver: Solver) -> CombinedEvaluator:
     tables: dict[str, type[ResidualTable] | type[PatchTable]] = {
         "bilinear": ResidualTable,
         "spline": PatchTable,
+        "tps": PatchTable,
     }
     if interpolant not in tables:
         raise ModelFormatError(
-            f"residual_interpolant must be 'bilinear' or 'spline', got {interpolant!r}"
+            f"residual_interpolant must be 'bilinear', 'spline' or 'tps', got {interpolant!r}"
         )
     table = tables[interpolant]
     at = d.get("forward_table_at", "ideal")
-    if at not in ("ideal", "base") or (at == "base" and interpolant != "spline"):
+    if at not in ("ideal", "base") or (at == "base" and table is not PatchTable):
         raise ModelFormatError(
-            f"forward_table_at must be 'ideal' or, for a spline, 'base'; got {at!r}"
+            f"forward_table_at must be 'ideal' or, for patches, 'base'; got {at!r}"
         )
     return CombinedEvaluator(
         Lattice.from_dict(field(d, "lattice", "model")),

@@ -1,0 +1,127 @@
+"""The thin-plate residual map: the interpolating spline, its patches, the combined fit."""
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.interpolate import RBFInterpolator
+
+from app.numerics.errors import EstimationError, ParameterError
+from app.numerics.lattice import Lattice, NodeData
+from app.numerics.methods import fit_model
+from app.numerics.models import thinplate
+from app.numerics.models.thinplate import tps_table
+from app.numerics.params import FitParams
+from app.numerics.plate import Plate
+from app.numerics.serialize import dump_model, load_model
+from app.numerics.simulate import SimulatedDevice, simulate_plate
+
+from .conftest import points_on_plate
+
+PLATE = Plate(9, 13, 3.0, 3.0)
+LATTICE = Lattice.of_plate(PLATE)
+NODES = LATTICE.nodes().reshape(-1, 2)
+
+
+def _field(p: np.ndarray) -> np.ndarray:
+    return np.stack([np.sin(p[:, 0] / 7) * np.cos(p[:, 1] / 5), 1e-3 * p[:, 0] * p[:, 1]], -1)
+
+
+def _table_at(table, pts: np.ndarray) -> np.ndarray:
+    out = np.zeros_like(pts)
+    table.add_to(LATTICE, pts, out)
+    return out
+
+
+def test_the_patches_are_scipys_thin_plate_spline() -> None:
+    """Exact at the nodes; between them the Hermite patches of the spline's values,
+    slopes and cross derivatives are within 0.4 % of the field's size of scipy's
+    thin-plate RBF through the same values (an independent solve and evaluation)."""
+    values = _field(NODES)
+    table = tps_table(LATTICE, NODES, values)
+    assert_allclose(_table_at(table, NODES), values, rtol=0, atol=1e-12)
+    pts = points_on_plate(PLATE, 5000, seed=1)
+    reference = RBFInterpolator(NODES, values, kernel="thin_plate_spline")(pts)
+    assert np.abs(_table_at(table, pts) - reference).max() < 4e-3 * np.abs(values).max()
+    assert table.smoothing == {"interpolant": "thin-plate spline", "nodes": NODES.shape[0]}
+
+
+def test_the_slopes_at_the_nodes_are_the_splines() -> None:
+    """The patches carry the spline's gradient at each node (central differences of
+    scipy's spline there), so the table is C¹ across the cells."""
+    values = _field(NODES)
+    table = tps_table(LATTICE, NODES, values)
+    rbf = RBFInterpolator(NODES, values, kernel="thin_plate_spline")
+    inner = NODES[(np.abs(NODES[:, 0]) < 15) & (np.abs(NODES[:, 1]) < 9)]
+    h = 1e-5
+    for d in (np.array([h, 0.0]), np.array([0.0, h])):
+        ours = (_table_at(table, inner + d) - _table_at(table, inner - d)) / (2 * h)
+        theirs = (rbf(inner + d) - rbf(inner - d)) / (2 * h)
+        assert_allclose(ours, theirs, rtol=0, atol=1e-6)
+
+
+def test_scattered_sites_and_holes() -> None:
+    """Sites off the lattice (a forward map's base images) are met to the patches'
+    accuracy; nodes without a site are filled by the spline."""
+    rng = np.random.default_rng(2)
+    keep = rng.random(NODES.shape[0]) > 0.1
+    sites = NODES[keep] + rng.normal(0.0, 0.01, (keep.sum(), 2))
+    values = _field(sites)
+    table = tps_table(LATTICE, sites, values)
+    # sites 0.01 mm off the nodes: the patches meet them to O(δ²) of the spline's
+    # second derivative (the spline's own log singularity at the site)
+    assert_allclose(_table_at(table, sites), values, rtol=0, atol=3e-5)
+    reference = RBFInterpolator(sites, values, kernel="thin_plate_spline")(NODES[~keep])
+    assert_allclose(_table_at(table, NODES[~keep]), reference, rtol=0, atol=1e-9)
+
+
+def test_degenerate_and_oversized_plates_are_refused(monkeypatch) -> None:
+    line = np.stack([np.linspace(-10, 10, 8), np.zeros(8)], -1)
+    with pytest.raises(EstimationError) as err:
+        tps_table(LATTICE, line, np.zeros((8, 2)))
+    assert err.value.message == (
+        "the thin-plate residual map cannot be solved on these 8 nodes (all on one line, "
+        "or two at the same place)"
+    )
+    monkeypatch.setattr(thinplate, "MAX_NODES", 100)
+    with pytest.raises(EstimationError) as err:
+        tps_table(LATTICE, NODES, _field(NODES))
+    assert err.value.message == (
+        "a thin-plate residual map takes at most 100 nodes (its dense solve grows as n³), "
+        "the plate has 117: use residual_interpolant 'spline'"
+    )
+
+
+def test_residual_step_must_be_one() -> None:
+    with pytest.raises(ParameterError) as err:
+        FitParams(method="combined", residual_interpolant="tps", residual_step=2)
+    assert err.value.field == "residual_step"
+    assert err.value.message == (
+        "residual_step must be 1 with residual_interpolant 'tps' (the thin-plate spline "
+        "passes through every node), got 2"
+    )
+    with pytest.raises(ParameterError) as err:
+        FitParams(method="combined", residual_interpolant="thin-plate")
+    assert err.value.field == "residual_interpolant"
+
+
+@pytest.mark.parametrize("base", ["poly", "radial"])
+def test_the_combined_fit_passes_through_every_node_and_exports(base: str) -> None:
+    plate = Plate(9, 9, 20.0, 20.0)
+    sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate), repetitions=1, seed=4)
+    data = NodeData.of_measurement(sim.measurement)
+    params = FitParams(method="combined", combined_base=base, residual_interpolant="tps")
+    model = fit_model(data, params)
+    assert model.interpolant == "tps" and model.forward_on_base
+    U, X, *_ = data.flat()
+    # the forward map is read at the base images, a few µm off the nodes: met to 1e-8 mm
+    assert_allclose(model.forward(U).points, X, rtol=0, atol=1e-8)
+    assert_allclose(model.inverse(X).points, U, rtol=0, atol=1e-9 * 1e3)  # counts
+    again = load_model(dump_model(model))
+    assert again.interpolant == "tps"
+    xy = points_on_plate(plate, 2000, seed=5)
+    assert_allclose(again.inverse(xy).points, model.inverse(xy).points, rtol=0, atol=0)
+    exact = FitParams(
+        method="combined", combined_base=base, residual_interpolant="tps", inverse="exact"
+    )
+    uv = fit_model(data, exact).inverse(xy)
+    assert_allclose(model.forward(uv.points).points, xy, rtol=0, atol=1e-9)
