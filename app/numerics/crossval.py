@@ -13,8 +13,10 @@ so the residuals of a held-out fold F are exactly ``(I − H_FF)⁻¹ e_F`` with
 (weighted) hat matrix; for the radial model the same formula with the hat matrix
 of the Jacobian at the solution is the usual linearised leave-out (exact to first
 order in the change of the parameters). The combined and interpolation methods
-are refitted per fold; interp's held-out residuals also carry its cells' error between
-the nodes, which its hole filling hides (:func:`_with_cells`).
+are refitted per fold (a thin-plate map on more than :data:`THIN_PLATE_REFIT_NODES`
+nodes: its base once, the spline's leave-out in closed form); interp's held-out
+residuals also carry its cells' error between the nodes, which its hole filling hides
+(:func:`_with_cells`).
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ from .bases import vander2d
 from .errors import CalibrationError
 from .lattice import NodeData
 from .methods import fit_model
-from .models import CalibrationModel
+from .models import CalibrationModel, thinplate
 from .models.base import BoolArray
+from .models.combined import CombinedModel
 from .models.grid import GridModel
 from .models.radial import fit_radial_map
 from .params import FitParams
@@ -114,7 +117,32 @@ def cross_validate(data: NodeData, params: FitParams) -> CrossValidation:
         return _poly(data, params)
     if params.method == "radial":
         return _radial(data, params)
+    if params.method == "combined" and params.residual_interpolant == "tps":
+        return _thin_plate(data, params)
     return _refit(data, params)
+
+
+#: Above this many nodes a thin-plate map's folds hold its base fixed and take the
+#: spline's leave-out in closed form (the base's leverage is under 5 % there); below,
+#: each fold is refitted, base and spline.
+THIN_PLATE_REFIT_NODES = 300
+
+
+def _thin_plate(data: NodeData, params: FitParams) -> CrossValidation:
+    """Held-out residuals of a base plus thin-plate map: refitted per fold on small
+    plates; on larger ones, the base fitted once and each fold's residuals the spline's
+    through the other folds, in closed form (:func:`.models.thinplate.held_out`: one
+    inverse of its system instead of a dense solve a fold)."""
+    U, X, _, rows, cols = data.flat()
+    if U.shape[0] <= THIN_PLATE_REFIT_NODES:
+        return _refit(data, params)
+    model = fit_model(data, params)
+    assert isinstance(model, CombinedModel)
+    folds = fold_ids(U.shape[0])
+    b = model.forward_base(U)  # the forward map's sites: the base images
+    fwd = thinplate.held_out(data.lattice, b, X - b, folds)
+    inv = thinplate.held_out(data.lattice, X, U - model.inverse_base(X), folds)
+    return CrossValidation(fwd * UM_PER_MM, inv, rows, cols, "closed form", data.shape)
 
 
 def held_out_residuals(Q: FloatArray, ew: FloatArray, folds: NDArray[np.int64]) -> FloatArray:

@@ -234,7 +234,10 @@ def _selection(
     resolved = [params.replace(**cand) for cand in cands]  # validates every field
     rows_out, cvs = [], []
     for i, p in enumerate(resolved):
-        row, cv = _evaluate(p, data)
+        if candidates is None and p.residual_interpolant == "tps" and n > AUTO_THIN_PLATE_NODES:
+            row, cv = _not_evaluated(p, _THIN_PLATE_SKIPPED.format(AUTO_THIN_PLATE_NODES, n)), None
+        else:
+            row, cv = _evaluate(p, data)
         rows_out.append({**row, "index": i, "complexity": complexity(p, n)})
         cvs.append(cv)
     best = _best(rows_out, cvs, _tie_break(measurement, resolved, rows_out))
@@ -416,6 +419,30 @@ def _finite_cv(row: dict[str, Any]) -> bool:
     return s is not None and math.isfinite(s) and row["cv"]["forward"]["n_not_converged"] == 0
 
 
+#: auto's default candidates take the thin-plate maps only on plates of at most this
+#: many nodes: their dense solves cost ~2 s of a 975-node selection otherwise 1.7 s
+#: long, and the plates where a thin-plate map wins are coarse (9 × 9 read once).
+AUTO_THIN_PLATE_NODES = 700
+_THIN_PLATE_SKIPPED = (
+    "not evaluated: auto takes a thin-plate map on plates of at most {} nodes (its dense "
+    "solves), this one has {}; ask for it among the candidates of POST /selection"
+)
+
+
+def _not_evaluated(p: FitParams, reason: str) -> dict[str, Any]:
+    return {
+        "label": label(p),
+        "params": concrete(p),
+        "error": reason,
+        "fit": None,
+        "cv": None,
+        "heldout": None,
+        "points_per_s": None,
+        "fit_time_ms": None,
+        "tied_with_best": False,
+    }
+
+
 def _evaluate(p: FitParams, data: NodeData) -> tuple[dict[str, Any], CrossValidation | None]:
     row: dict[str, Any] = {"label": label(p), "params": concrete(p), "error": None}
     try:
@@ -424,16 +451,7 @@ def _evaluate(p: FitParams, data: NodeData) -> tuple[dict[str, Any], CrossValida
         row["fit_time_ms"] = (time.perf_counter() - t0) * 1e3
         cv = cross_validate(data, p)
     except CalibrationError as exc:
-        row.update(
-            error=exc.message,
-            fit=None,
-            cv=None,
-            heldout=None,
-            points_per_s=None,
-            fit_time_ms=None,
-            tied_with_best=False,
-        )
-        return row, None
+        return _not_evaluated(p, exc.message), None
     U, X, _, rows, cols = data.flat()
     row["fit"] = figures((X - model.forward(U).points) * UM_PER_MM, rows, cols)
     row["cv"] = cv.to_dict()

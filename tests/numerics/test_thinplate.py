@@ -125,3 +125,58 @@ def test_the_combined_fit_passes_through_every_node_and_exports(base: str) -> No
     )
     uv = fit_model(data, exact).inverse(xy)
     assert_allclose(model.forward(uv.points).points, xy, rtol=0, atol=1e-9)
+
+
+def test_the_closed_form_leave_out_is_the_spline_through_the_other_folds() -> None:
+    """(B_FF)⁻¹ (B y)_F for every fold at once equals scipy's spline fitted without the
+    fold and evaluated there."""
+    rng = np.random.default_rng(3)
+    sites = NODES + rng.normal(0.0, 0.05, NODES.shape)
+    values = _field(sites) + rng.normal(0.0, 0.01, sites.shape)
+    folds = rng.permutation(NODES.shape[0]) % 7
+    got = thinplate.held_out(LATTICE, sites, values, folds)
+    for f in range(7):
+        out = folds == f
+        spline = RBFInterpolator(sites[~out], values[~out], kernel="thin_plate_spline")
+        assert_allclose(got[out], values[out] - spline(sites[out]), rtol=0, atol=1e-8)
+
+
+def test_large_plates_hold_the_base_and_agree_with_refits(monkeypatch) -> None:
+    """Above 300 nodes the folds keep the base fitted once: within 0.5 % of refitting
+    base and spline per fold (357 nodes: 2.6425 against 2.6456 µm), ~10× faster."""
+    from app.numerics import crossval
+
+    plate = Plate(17, 21, 8.0, 8.0)
+    sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate), repetitions=1, seed=3)
+    data = NodeData.of_measurement(sim.measurement)
+    params = FitParams(method="combined", residual_interpolant="tps")
+    closed = crossval.cross_validate(data, params)
+    assert closed.method == "closed form"
+    monkeypatch.setattr(crossval, "THIN_PLATE_REFIT_NODES", 10_000)
+    refit = crossval.cross_validate(data, params)
+    assert refit.method == "refit"
+    for a, b in ((closed.forward, refit.forward), (closed.inverse, refit.inverse)):
+        ratio = np.sqrt(np.mean(np.sum(a**2, 1)) / np.mean(np.sum(b**2, 1)))
+        assert abs(ratio - 1.0) < 5e-3
+
+
+def test_auto_takes_thin_plate_maps_on_coarser_plates_only() -> None:
+    from app.numerics.selection import selection_table
+
+    plate = Plate(27, 27, 5.0, 5.0)  # 729 nodes
+    sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate), repetitions=1, seed=1)
+    candidates = [
+        {"method": "poly", "degree": 3},
+        {"method": "combined", "residual_interpolant": "tps"},
+    ]
+    rows = selection_table(sim.measurement, FitParams(), candidates)["candidates"]
+    assert rows[1]["error"] is None  # asked for: evaluated
+    rows = selection_table(sim.measurement, FitParams(method="auto"))["candidates"]
+    skipped = [r for r in rows if r["params"].get("residual_interpolant") == "tps"]
+    assert len(skipped) == 2
+    assert all(
+        r["error"] == "not evaluated: auto takes a thin-plate map on plates of at most 700 "
+        "nodes (its dense solves), this one has 729; ask for it among the candidates of "
+        "POST /selection"
+        for r in skipped
+    )

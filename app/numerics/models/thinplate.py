@@ -15,6 +15,7 @@ Its solve is dense, (n + 3)², so plates of more than :data:`MAX_NODES` nodes ar
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ..errors import EstimationError
 from ..lattice import Lattice
@@ -42,7 +43,23 @@ def check_size(n: int) -> None:
         )
 
 
-def _kernel_terms(
+def _phi(at: FloatArray, sites: FloatArray) -> FloatArray:
+    """φ(r) = r² log r = ½ r² log r² between points and sites, (m, k); 0 at r = 0."""
+    r2 = _squared_distances(at, sites)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = 0.5 * r2 * np.log(r2)
+    out[r2 <= 0.0] = 0.0
+    return out
+
+
+def _squared_distances(at: FloatArray, sites: FloatArray) -> FloatArray:
+    r2 = np.sum(at * at, axis=1)[:, None] + np.sum(sites * sites, axis=1)[None, :]
+    r2 -= 2.0 * (at @ sites.T)
+    np.maximum(r2, 0.0, out=r2)
+    return r2
+
+
+def _derivative_terms(
     at: FloatArray, sites: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """φ, ∂φ/∂x, ∂φ/∂y, ∂²φ/∂x∂y of φ(r) = r² log r between points and sites, (m, k).
@@ -52,38 +69,76 @@ def _kernel_terms(
     dx = at[:, None, 0] - sites[None, :, 0]
     dy = at[:, None, 1] - sites[None, :, 1]
     r2 = dx * dx + dy * dy
-    near = r2 <= 0.0
-    safe = np.where(near, 1.0, r2)
-    log_r2 = np.where(near, 0.0, np.log(safe))
-    phi = 0.5 * r2 * log_r2
+    r2[r2 <= 0.0] = 1.0  # log 1 = 0, and Δx = Δy = 0 there: every term below vanishes
+    log_r2 = np.log(r2)
     slope = log_r2 + 1.0
-    phi_x = np.where(near, 0.0, dx * slope)
-    phi_y = np.where(near, 0.0, dy * slope)
-    phi_xy = np.where(near, 0.0, 2.0 * dx * dy / safe)
-    return phi, phi_x, phi_y, phi_xy
+    return 0.5 * r2 * log_r2, dx * slope, dy * slope, 2.0 * dx * dy / r2
+
+
+def _system(sites: FloatArray) -> FloatArray:
+    """The interpolation system [[Φ, P], [Pᵀ, 0]], P = [1, x, y]: (k + 3)²."""
+    k = sites.shape[0]
+    system = np.zeros((k + 3, k + 3))
+    system[:k, :k] = _phi(sites, sites)
+    system[:k, k] = system[k, :k] = 1.0
+    system[:k, k + 1 :] = sites
+    system[k + 1 :, :k] = sites.T
+    return system
 
 
 def _solve(sites: FloatArray, values: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Weights (k, 2) and the affine part (3, 2) of the interpolating spline."""
     k = sites.shape[0]
-    phi = _kernel_terms(sites, sites)[0]
-    affine = np.column_stack([np.ones(k), sites])
-    system = np.zeros((k + 3, k + 3))
-    system[:k, :k] = phi
-    system[:k, k:] = affine
-    system[k:, :k] = affine.T
     rhs = np.zeros((k + 3, values.shape[1]))
     rhs[:k] = values
     try:
-        sol = np.linalg.solve(system, rhs)
+        sol = np.asarray(np.linalg.solve(_system(sites), rhs), dtype=np.float64)
     except np.linalg.LinAlgError:
         sol = np.full_like(rhs, np.nan)
     if not np.isfinite(sol).all():
-        raise EstimationError(
-            f"the thin-plate residual map cannot be solved on these {k} nodes (all on one "
-            "line, or two at the same place)"
-        )
+        raise _degenerate(k)
     return sol[:k], sol[k:]
+
+
+def _degenerate(k: int) -> EstimationError:
+    return EstimationError(
+        f"the thin-plate residual map cannot be solved on these {k} nodes (all on one "
+        "line, or two at the same place)"
+    )
+
+
+def held_out(
+    lattice: Lattice, sites: FloatArray, values: FloatArray, folds: NDArray[np.int64]
+) -> FloatArray:
+    """(k, 2) residuals of ``values`` at each fold's ``sites`` predicted by the spline
+    through the other folds, in closed form: with B the inverse of the interpolation
+    system and y the values padded by the affine rows' zeros, a fold F's residuals are
+    (B_FF)⁻¹ (B y)_F (Rippa's leave-one-out, by blocks) — one inverse for all folds."""
+    check_size(sites.shape[0])
+    centre, scale = _frame(lattice)
+    k = sites.shape[0]
+    try:
+        inverse = np.linalg.inv(_system((sites - centre) / scale))
+    except np.linalg.LinAlgError:
+        raise _degenerate(k) from None
+    y = np.zeros((k + 3, values.shape[1]))
+    y[:k] = values
+    by = inverse @ y
+    out = np.full_like(values, np.nan)
+    for f in range(int(folds.max()) + 1):
+        idx = np.flatnonzero(folds == f)
+        try:
+            out[idx] = np.linalg.solve(inverse[np.ix_(idx, idx)], by[idx])
+        except np.linalg.LinAlgError:
+            continue  # the others cannot predict this fold
+    return out
+
+
+def _frame(lattice: Lattice) -> tuple[FloatArray, float]:
+    """Centre and half span of the plate: the spline's coordinates are (p − c) / s."""
+    nodes = lattice.nodes().reshape(-1, 2)
+    lo, hi = nodes.min(axis=0), nodes.max(axis=0)
+    return 0.5 * (lo + hi), 0.5 * float((hi - lo).max()) or 1.0
 
 
 def tps_table(lattice: Lattice, sites: FloatArray, values: FloatArray) -> PatchTable:
@@ -96,13 +151,11 @@ def tps_table(lattice: Lattice, sites: FloatArray, values: FloatArray) -> PatchT
     check_size(sites.shape[0])
     nodes = lattice.nodes()
     rows, cols = nodes.shape[:2]
-    centre = 0.5 * (nodes.reshape(-1, 2).min(axis=0) + nodes.reshape(-1, 2).max(axis=0))
-    scale = 0.5 * float(np.ptp(nodes.reshape(-1, 2), axis=0).max()) or 1.0
+    centre, scale = _frame(lattice)
     weights, affine = _solve((sites - centre) / scale, values)
-    phi, phi_x, phi_y, phi_xy = _kernel_terms(
-        (nodes.reshape(-1, 2) - centre) / scale, (sites - centre) / scale
-    )
-    f = phi @ weights + affine[0] + ((nodes.reshape(-1, 2) - centre) / scale) @ affine[1:]
+    at = (nodes.reshape(-1, 2) - centre) / scale
+    phi, phi_x, phi_y, phi_xy = _derivative_terms(at, (sites - centre) / scale)
+    f = phi @ weights + affine[0] + at @ affine[1:]
     # Slopes per mm of the plate, then per cell (s, t ∈ [0, 1] across one step).
     fx = (phi_x @ weights + affine[1]) / scale
     fy = (phi_y @ weights + affine[2]) / scale
