@@ -48,6 +48,12 @@ CASES = [
     ("lens poly3-barrel", camera_plate(13, 19), 3, {"method": "combined",
                                                      "combined_base": "radial",
                                                      "residual_interpolant": "spline"}),
+    ("film scanner", Plate(13, 20, 10.0, 10.0), 5, {"method": "interp"}),
+    ("lens brown-barrel", camera_plate(9, 13), 5, {"method": "interp"}),
+    ("film scanner", Plate(9, 9, 20.0, 20.0), 5, {"method": "combined",
+                                                  "residual_interpolant": "tps"}),
+    ("film scanner", Plate(9, 9, 20.0, 20.0), 1, {"method": "combined",
+                                                  "residual_interpolant": "tps"}),
 ]  # fmt: skip
 
 

@@ -17,7 +17,9 @@ device. Per output coordinate c and plate node i,
 - h_i the leverage of node i: exact for the polynomial (the hat matrix of its
   weighted design) and the radial model (of its Jacobian at the solution); for the
   refitted methods, the mean leverage the cross-validation implies
-  (h̄ = 1 − Σ e_fit·e_cv / Σ e_cv², exact for a linear smoother; 1 for interpolation);
+  (h̄ = 1 − Σ e_fit·e_cv / Σ e_cv², exact for a linear smoother; 1 for interpolation;
+  in σ_c² h_i of a map through every node, the mean share of a node's noise its
+  interpolant carries between the nodes, :data:`BETWEEN_NOISE_SHARE`);
 - b_c(i)² the model error at node i, the larger of two views of the cross-validation:
   the held-out residuals smoothed over the plate (λ by GCV) and squared, less the
   share of their noise the smoothing keeps (diag(S Sᵀ) σ²(1 + h)) — a model's error is
@@ -510,7 +512,10 @@ def uncertainty_of(
         elif held_readings is not None:
             # Any other residual map: held-out readings judge it at full density.
             bias2 = np.minimum(bias2, np.maximum(0.0, held_readings[k] - noise * h))
-        node = np.sqrt(noise * h + bias2)
+        # A map through every node carries a node's whole noise at the node but less
+        # between the nodes, where the points are: its mean share there.
+        share = between_noise_share(model)
+        node = np.sqrt(noise * (h if share is None else share) + bias2)
         table = np.full((*data.shape, 2), np.nan)
         table[rows, cols] = node
         valid = data.valid
@@ -583,6 +588,22 @@ def interpolates_every_node(model: CalibrationModel) -> bool:
         return False
     table = model.forward_table
     return model.interpolant == "tps" or (isinstance(table, ResidualTable) and table.step == 1)
+
+
+#: Mean over the plate of Σ_j w_j(x)², w the cardinal weights of a map through every
+#: node: the share of a node value's noise variance the map carries between the nodes.
+#: Bilinear cells: (2/3)² exactly; the thin-plate spline: 0.69–0.71, measured with white
+#: noise on 9 × 9 and 17 × 17 lattices (it overshoots between nodes, the cells do not).
+BETWEEN_NOISE_SHARE = {"bilinear": 4.0 / 9.0, "tps": 0.70}
+
+
+def between_noise_share(model: CalibrationModel) -> float | None:
+    """:data:`BETWEEN_NOISE_SHARE` of a map through every node; None for other models."""
+    if not interpolates_every_node(model):
+        return None
+    if isinstance(model, CombinedModel) and model.interpolant == "tps":
+        return BETWEEN_NOISE_SHARE["tps"]
+    return BETWEEN_NOISE_SHARE["bilinear"]
 
 
 def _between_nodes(model: CalibrationModel, direction: str) -> FloatArray | None:

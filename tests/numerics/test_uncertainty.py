@@ -47,6 +47,18 @@ CASES = [
     ("scanner", Plate(13, 20, 10.0, 10.0), 5, {"method": "interp"}),
     ("lens", camera_plate(9, 13), 5, {"method": "interp"}),
     ("lens", camera_plate(9, 13), 1, {"method": "interp"}),
+    # maps through every node read once: their noise between the nodes, not at them
+    # (RMS ratio 0.53–0.65 for the thin-plate map and 0.6 for interp when it was the
+    # node's whole noise)
+    ("scanner", Plate(13, 20, 10.0, 10.0), 1, {"method": "interp"}),
+    ("scanner", Plate(13, 20, 10.0, 10.0), 1, {"method": "combined", "degree": 3}),
+    (
+        "scanner",
+        Plate(13, 20, 10.0, 10.0),
+        1,
+        {"method": "combined", "residual_interpolant": "tps"},
+    ),
+    ("scanner", Plate(9, 9, 20.0, 20.0), 5, {"method": "combined", "residual_interpolant": "tps"}),
 ]
 
 
@@ -564,3 +576,32 @@ def test_the_noise_in_plate_units_follows_the_calibrations_slope() -> None:
     affine = (unc.device_scale(data) ** 2) @ noise_u
     assert got.max() > 1.1 * got[centre].max()  # the corners' slope is not the centre's
     assert np.all(np.abs(got.mean(axis=0) / affine - 1.0) < 0.2)
+
+
+def test_the_noise_a_map_through_every_node_carries_between_the_nodes() -> None:
+    """White noise at the nodes through bilinear cells keeps (2/3)² of its variance on
+    average over the plate, through the thin-plate spline 0.70 (it overshoots)."""
+    from app.numerics.lattice import Lattice
+    from app.numerics.models.residual import PatchTable, ResidualTable
+    from app.numerics.models.thinplate import tps_table
+
+    plate = Plate(9, 9, 10.0, 10.0)
+    lattice = Lattice.of_plate(plate)
+    nodes = lattice.nodes().reshape(-1, 2)
+    rng = np.random.default_rng(5)
+    pts = points_on_plate(plate, 4000, seed=6)
+    shares: dict[str, list[float]] = {"bilinear": [], "tps": []}
+    for _ in range(60):
+        v = rng.normal(0.0, 1.0, (81, 2))
+        cells = ResidualTable(
+            1, np.arange(9.0), np.arange(9.0), v.reshape(9, 9, 2), np.zeros((9, 9), bool)
+        )
+        for name, table in (
+            ("bilinear", PatchTable.of_bilinear(cells)),
+            ("tps", tps_table(lattice, nodes, v)),
+        ):
+            out = np.zeros_like(pts)
+            table.add_to(lattice, pts, out)
+            shares[name].append(float(np.mean(out**2)))
+    for name, expected in unc.BETWEEN_NOISE_SHARE.items():
+        assert abs(np.mean(shares[name]) - expected) < 0.03, (name, np.mean(shares[name]))
