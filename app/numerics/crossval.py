@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -52,11 +53,14 @@ LOO_MAX_NODES = 60
 SEED = 0
 
 
+@lru_cache(maxsize=64)
 def fold_ids(n: int) -> NDArray[np.int64]:
-    """(n,) fold of each valid node: leave-one-out up to LOO_MAX_NODES, else K_FOLDS."""
+    """(n,) fold of each valid node: leave-one-out up to LOO_MAX_NODES, else K_FOLDS
+    (read-only: made once per node count, a fit asks for it several times)."""
     k = n if n <= LOO_MAX_NODES else K_FOLDS
     ids = np.empty(n, dtype=np.int64)
     ids[np.random.default_rng(SEED).permutation(n)] = np.arange(n) % k
+    ids.setflags(write=False)
     return ids
 
 

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,7 +20,7 @@ from threadpoolctl import ThreadpoolController
 from .crossval import CrossValidation, cross_validate
 from .errors import CalibrationError, EstimationError
 from .lattice import NodeData
-from .methods import fit_model
+from .methods import fit_model, fit_model_timed, fitting_scope
 from .models import CalibrationModel, PolynomialModel, RadialModel
 from .params import FitParams
 from .plate import Measurement
@@ -121,7 +120,7 @@ def fit(
     """
     # A small least-squares problem: BLAS threads only add contention (100× slower
     # when the other core is busy), so the whole fit runs single-threaded.
-    with _blas_controller().limit(limits=1, user_api="blas"), smoothing_scope():
+    with _blas_controller().limit(limits=1, user_api="blas"), smoothing_scope(), fitting_scope():
         return _fit(measurement, params, stability)
 
 
@@ -173,9 +172,7 @@ def _fit(
         cv = _cross_validate(data, params)
     # Fitted once the nodes are known: a calibration whose crosses are rejected is not
     # first fitted with them.
-    t0 = time.perf_counter()
-    model = fit_model(data, params)
-    fit_time = time.perf_counter() - t0
+    model, fit_time = fit_model_timed(data, params)
     if isinstance(cv, CrossValidation):
         noise, source = reading_noise(measurement, data, _own_residuals(model, data))
         held = None

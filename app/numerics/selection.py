@@ -43,7 +43,7 @@ from .crossval import (
 )
 from .errors import CalibrationError, ParameterError
 from .lattice import NodeData
-from .methods import fit_model
+from .methods import fit_model, fitting_scope
 from .models.base import BoolArray
 from .params import MAX_DEGREE, FitParams
 from .plate import Measurement
@@ -198,7 +198,7 @@ def select(
     measurement: Measurement, params: FitParams, candidates: list[dict[str, Any]] | None = None
 ) -> tuple[dict[str, Any], CrossValidation | None]:
     """The selection table and the best candidate's cross-validation (None: no best)."""
-    with threadpool_limits(limits=1, user_api="blas"):
+    with threadpool_limits(limits=1, user_api="blas"), fitting_scope():
         return _selection(measurement, params, candidates)
 
 

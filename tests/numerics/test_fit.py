@@ -91,3 +91,24 @@ def test_export_states_the_domain_and_solver(scanner) -> None:
     assert d["domain"]["inverse"]["tolerance_mm"] == pytest.approx(0.1)
     assert len(d["domain"]["forward"]["outline"]) > 100
     assert d["solver"]["newton"]["tolerance_device_units"] == 1e-9
+
+
+def test_one_calibration_fits_its_method_once(monkeypatch) -> None:
+    """The misplaced-cross test, the cross-validation and the calibration share one fit
+    of the polynomial on the same nodes (it was made three times); outside a fit each
+    call fits."""
+    from app.numerics import methods
+    from app.numerics.lattice import NodeData
+
+    calls = []
+    real = methods._fit_model
+    monkeypatch.setattr(methods, "_fit_model", lambda d, p: calls.append(p) or real(d, p))
+    sim = simulate_plate(Plate(9, 11, 10.0, 10.0), seed=2)
+    params = FitParams(method="poly", degree=3)
+    result = fit(sim.measurement, params)
+    assert calls == [params]
+    assert result.report["fit_time_ms"] > 0.0  # the one real fit's time
+    data = NodeData.of_measurement(sim.measurement)
+    methods.fit_model(data, params)
+    methods.fit_model(data, params)
+    assert len(calls) == 3
