@@ -163,8 +163,22 @@ def test_a_bare_model_refuses_uncertainty() -> None:
     with pytest.raises(ParameterError) as err:
         model.forward(np.zeros((1, 2)), uncertainty=True)
     assert err.value.message == (
-        "this calibration has no uncertainty maps (it was made before they existed)"
+        "this calibration has no uncertainty maps (it was made before they existed, or on "
+        "a plate too small to cross-validate)"
     )
+
+
+def test_a_plate_too_small_to_cross_validate_says_so() -> None:
+    """Three nodes of a 2 × 2 plate: interp fits them, no fold can be refitted, so the
+    calibration has no uncertainty, and asking for it names both reasons."""
+    samples = np.array(simulate_plate(Plate(2, 2, 10.0, 10.0), repetitions=1).measurement.samples)
+    samples[:, 1, 1] = np.nan
+    model = fit(Measurement(Plate(2, 2, 10.0, 10.0), samples), FitParams(method="interp")).model
+    assert model.uncertainty is None
+    with pytest.raises(ParameterError) as err:
+        model.inverse(np.zeros((1, 2)), uncertainty=True)
+    assert err.value.field == "uncertainty"
+    assert "too small to cross-validate" in err.value.message
 
 
 def test_second_differences_see_noise_not_a_smooth_field() -> None:

@@ -150,7 +150,8 @@ class CalibrationModel(ABC):
     ) -> TransformResult:
         if self.uncertainty is None:
             raise ParameterError(
-                "this calibration has no uncertainty maps (it was made before they existed)",
+                "this calibration has no uncertainty maps (it was made before they existed, "
+                "or on a plate too small to cross-validate)",
                 "uncertainty",
             )
         # NaN points (not converged, or blanked by the policy) have no uncertainty.
