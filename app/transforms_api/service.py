@@ -94,9 +94,9 @@ def check_uncertainty_maps(entry: LoadedCalibration) -> None:
         return
     message = (
         f"calibration version {entry.version} of device {entry.device_id!r} has no "
-        "uncertainty maps: it was fitted before they existed (its model document has no "
-        '"uncertainty"); fit its plate again for a calibration with them, or leave out '
-        "uncertainty=true"
+        "uncertainty maps: it was fitted before they existed, or on a plate too small to "
+        'cross-validate (its model document has no "uncertainty"); fit its plate again for '
+        "a calibration with them, or leave out uncertainty=true"
     )
     raise AppError(
         409,

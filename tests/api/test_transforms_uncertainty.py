@@ -210,8 +210,9 @@ def test_a_calibration_without_maps_is_a_409(
         engine.dispose()
     detail = (
         f"calibration version 1 of device {device!r} has no uncertainty maps: it was fitted "
-        'before they existed (its model document has no "uncertainty"); fit its plate again '
-        "for a calibration with them, or leave out uncertainty=true"
+        "before they existed, or on a plate too small to cross-validate (its model document "
+        'has no "uncertainty"); fit its plate again for a calibration with them, or leave '
+        "out uncertainty=true"
     )
     for direction, body in (("forward", {"u": 1e5, "v": 1e5}), ("inverse", {"points": [[0, 0]]})):
         r = client.post(
