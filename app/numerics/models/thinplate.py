@@ -23,7 +23,7 @@ from .base import FloatArray
 from .residual import PatchTable, coarse_indices
 
 #: Largest plate a thin-plate map is fitted on: the dense solve takes ~0.03 s at 975
-#: nodes and grows as n³ (every fold of a cross-validation solves it again).
+#: nodes and grows as n³ (so does the cross-validation's inverse of the system).
 MAX_NODES = 1200
 
 #: How a thin-plate table is marked in its ``smoothing`` record (and so in the export).
@@ -121,6 +121,8 @@ def held_out(
         inverse = np.linalg.inv(_system((sites - centre) / scale))
     except np.linalg.LinAlgError:
         raise _degenerate(k) from None
+    if not np.isfinite(inverse).all():
+        raise _degenerate(k)
     y = np.zeros((k + 3, values.shape[1]))
     y[:k] = values
     by = inverse @ y
