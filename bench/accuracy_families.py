@@ -13,14 +13,17 @@ here, independently of that code, so that tuning to the simulator shows:
 - **division-model lenses**: x_d = c + (x − c) / (1 + λ r²), 3 % and 10 % barrel at the
   corner, decentred, in pixels (250 px/mm) — not the Brown–Conrady polynomial the radial
   model fits;
-- **moustache lenses**: r (1 − 0.04 ρ² + 0.035 ρ⁴), decentred.
+- **moustache lenses**: r (1 − 0.04 ρ² + 0.035 ρ⁴), decentred;
+- **astronomical detectors** in the manner of FITS SIP: a skewed linear map to 15 µm pixels
+  plus a random polynomial distortion of total order 2–4, a few pixels at the corners,
+  on 11 × 21 and 21 × 41 plates over 120 × 60 mm.
 
 Plates 9 × 9 and 17 × 17 (scanner-like, 160 mm) and 5 × 7 to 17 × 25 (the 36 × 24 mm
 frame), read once and five times, 1 µm noise; peers and error measure as in
 ``accuracy_methods`` (scipy's thin-plate RBF interpolating and smoothed by leave-one-out,
 scikit-image's polynomial of the best order by true error). Ratio = auto / best peer.
 
-    .venv/bin/python bench/accuracy_families.py          # every family (about 3 minutes)
+    .venv/bin/python bench/accuracy_families.py          # every family (about 2.5 minutes)
     .venv/bin/python bench/accuracy_families.py grf      # the cases whose name contains it
 """
 
@@ -136,6 +139,24 @@ def moustache_lens(plate: Plate) -> Device:
     return Device(250.0, fn)
 
 
+def sip_detector(plate: Plate, seed: int) -> Device:
+    """An astronomical detector in the manner of FITS SIP: a skewed linear map to pixels
+    (15 µm, 66.7 px/mm) plus a polynomial distortion of total order 2–4 with a few
+    pixels at the corners, coefficients random."""
+    rng = np.random.default_rng(seed)
+    _, x1, _, y1 = plate.extent
+    terms = [(p, q) for p in range(5) for q in range(5) if 2 <= p + q <= 4]
+    a = rng.normal(0.0, 1.0, (len(terms), 2)) * 2.0 / len(terms) ** 0.5  # px at the corner
+    lin = np.array([[66.7, 0.4], [-0.3, 66.5]])
+
+    def fn(p: np.ndarray) -> np.ndarray:
+        sx, sy = p[..., 0] / x1, p[..., 1] / y1
+        d = sum((sx**i * sy**j)[..., None] * a[k] for k, (i, j) in enumerate(terms))
+        return p @ lin.T + np.array([1024.0, 2048.0]) + d
+
+    return Device(66.7, fn)
+
+
 def cases() -> list[am.Case]:
     out = []
     for n in (9, 17):
@@ -156,6 +177,10 @@ def cases() -> list[am.Case]:
                 am.Case(f"{name} {rows}x{cols}", plate, dev, ell, rows + ell)  # type: ignore[arg-type]
                 for ell in (1, 5)
             ]
+    for rows, cols in ((11, 21), (21, 41)):
+        plate = Plate(rows, cols, 120.0 / (cols - 1), 60.0 / (rows - 1))
+        dev = sip_detector(plate, rows)
+        out += [am.Case(f"sip {rows}x{cols}", plate, dev, ell, rows + ell) for ell in (1, 5)]  # type: ignore[arg-type]
     return out
 
 
