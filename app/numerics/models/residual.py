@@ -339,6 +339,10 @@ class GridSmoother:
         self.Py, self.wy, self.Vy = _difference_eig(rows)
         self.Px, self.wx, self.Vx = _difference_eig(cols)
         self.penalty = self.wy[:, None] + self.wx[None, :]
+        # Every GCV λ's gains and their sum (the effective degrees of freedom on the
+        # whole lattice), made once per shape: every smoothing reads them.
+        self._gcv_gains = 1.0 / (1.0 + GCV_LAMBDAS[:, None, None] * self.penalty[None])
+        self._gcv_edf = self._gcv_gains.sum(axis=(1, 2))
 
     def _gain(self, lam: float) -> FloatArray:
         return 1.0 / (1.0 + lam * self.penalty)
@@ -390,7 +394,7 @@ class GridSmoother:
         """
         coeffs = self.Vy.T @ y @ self.Vx
         n = int(valid.sum())
-        gains = 1.0 / (1.0 + GCV_LAMBDAS[:, None, None] * self.penalty[None])  # (L, r, c)
+        gains = self._gcv_gains  # (L, r, c)
         rss = np.sum(((1.0 - gains) * coeffs) ** 2, axis=(1, 2))  # every node (Parseval)
         missing = valid.size - n
         if 0 < missing <= FEW_MISSING * valid.size:
@@ -405,7 +409,7 @@ class GridSmoother:
         elif missing:
             fitted = self.Vy @ (gains * coeffs) @ self.Vx.T  # every λ at once
             rss = np.sum(np.where(valid, y - fitted, 0.0) ** 2, axis=(1, 2))
-        return rss, gains.sum(axis=(1, 2)) * (n / valid.size), n
+        return rss, self._gcv_edf * (n / valid.size), n
 
     def _gcv_lambda(
         self, y: FloatArray, valid: BoolArray, sums: RssEdf | None = None
