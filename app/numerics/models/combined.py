@@ -330,17 +330,18 @@ def fit_combined(
     (fwd, fcond), (inv, icond) = _fit_base(data, base, degree, basis, radial_terms, tangential)
     valid = data.valid
     shape = (*valid.shape, 2)
+    images = fwd(U)  # the base images b_j = B(u_j) of the nodes
     fres = np.full(shape, np.nan)
-    fres[valid] = X - fwd(U)
+    fres[valid] = X - images
     ires = np.full(shape, np.nan)
     ires[valid] = U - inv(X)
     ftab: ResidualMap
     itab: ResidualMap
     on_base = interpolant in ("spline", "tps")
     if interpolant == "tps":
-        # through the base images b_j = B(u_j), where x = b + S(b) reads it
-        ftab = tps_table(data.lattice, fwd(U), X - fwd(U))
-        itab = tps_table(data.lattice, X, U - inv(X))
+        # the forward map through the base images, where x = b + S(b) reads it
+        ftab = tps_table(data.lattice, images, fres[valid])
+        itab = tps_table(data.lattice, X, ires[valid])
     elif on_base:
         fnoise, inoise = _residual_noise(data, fwd, U)
         ftab = spline_table(data.lattice, valid, fres, fnoise, on_base_image=True)
