@@ -323,6 +323,74 @@ class PolyFit:
     conditioning: Conditioning
 
 
+def _check_support(
+    n: int,
+    degree: int,
+    index_rows: NDArray[np.int64] | None,
+    index_cols: NDArray[np.int64] | None,
+    what: str,
+) -> None:
+    """Refuse a degree the node count or the lattice's distinct rows and columns
+    cannot support (:func:`fit_poly`)."""
+    terms = n_terms(degree)
+    if n < terms:
+        raise EstimationError(
+            f"{what}: fewer usable nodes ({n}) than terms ({terms}) for degree {degree}",
+            "degree",
+        )
+    for label, idx in (("rows", index_rows), ("columns", index_cols)):
+        if idx is not None:
+            distinct = np.unique(idx).size
+            if distinct < degree + 1:
+                raise EstimationError(
+                    f"{what}: degree {degree} needs at least {degree + 1} distinct plate "
+                    f"{label} with measured nodes, got {distinct}",
+                    "degree",
+                )
+
+
+def _check_rank(sv_eq: FloatArray, n: int, degree: int, what: str) -> tuple[int, float]:
+    """(rank, condition number) of the column-equilibrated weighted Legendre design
+    from its singular values ``sv_eq``; refuse a rank-deficient or ill-conditioned one."""
+    terms = n_terms(degree)
+    rank = int(np.sum(sv_eq > sv_eq[0] * max(n, terms) * np.finfo(float).eps))
+    cond_eq = float(sv_eq[0] / sv_eq[-1]) if sv_eq[-1] > 0 else float("inf")
+    if rank < terms:
+        raise EstimationError(
+            f"{what}: the {n} usable nodes determine only {rank} of the {terms} terms "
+            f"of degree {degree} (collinear or clustered nodes)",
+            "degree",
+        )
+    if cond_eq > CONDITION_LIMIT:
+        raise EstimationError(
+            f"{what}: degree {degree} is numerically unsupported by these nodes: condition "
+            f"number {cond_eq:.3g} exceeds {CONDITION_LIMIT:g}",
+            "degree",
+        )
+    return rank, cond_eq
+
+
+def weighted_basis(
+    inputs: FloatArray,
+    weights: FloatArray,
+    degree: int,
+    *,
+    index_rows: NDArray[np.int64] | None = None,
+    index_cols: NDArray[np.int64] | None = None,
+    what: str = "PolynomialTransform",
+) -> FloatArray:
+    """(N, terms) orthonormal basis Q of the weighted Legendre design of ``degree`` on
+    normalised ``inputs``, refused as :func:`fit_poly` refuses the fit (the same
+    checks and messages; the equilibrated design's singular values read off its small
+    triangular factor). Q Qᵀ is the fit's hat matrix: residuals without coefficients."""
+    _check_support(inputs.shape[0], degree, index_rows, index_cols, what)
+    s, t = Window.of(inputs).normalise(inputs)
+    q, r = np.linalg.qr(vander2d(s, t, degree, "legendre") * np.sqrt(weights)[:, None])
+    # R's columns scaled as the design's: the same singular values as design / norms.
+    _check_rank(dense.singular_values(r / np.linalg.norm(r, axis=0)), inputs.shape[0], degree, what)
+    return np.asarray(q)
+
+
 def fit_poly(
     inputs: FloatArray,
     outputs: FloatArray,
@@ -357,41 +425,14 @@ def fit_poly(
     """
     terms = n_terms(degree)
     n = inputs.shape[0]
-    if n < terms:
-        raise EstimationError(
-            f"{what}: fewer usable nodes ({n}) than terms ({terms}) for degree {degree}",
-            "degree",
-        )
-    for label, idx in (("rows", index_rows), ("columns", index_cols)):
-        if idx is not None:
-            distinct = np.unique(idx).size
-            if distinct < degree + 1:
-                raise EstimationError(
-                    f"{what}: degree {degree} needs at least {degree + 1} distinct plate "
-                    f"{label} with measured nodes, got {distinct}",
-                    "degree",
-                )
+    _check_support(n, degree, index_rows, index_cols, what)
     window = Window.of(inputs)
     s, t = window.normalise(inputs)
     sw = np.sqrt(weights)
 
     legendre = vander2d(s, t, degree, "legendre") * sw[:, None]
     norms = np.linalg.norm(legendre, axis=0)
-    sv_eq = dense.singular_values(legendre / norms)
-    rank = int(np.sum(sv_eq > sv_eq[0] * max(n, terms) * np.finfo(float).eps))
-    cond_eq = float(sv_eq[0] / sv_eq[-1]) if sv_eq[-1] > 0 else float("inf")
-    if rank < terms:
-        raise EstimationError(
-            f"{what}: the {n} usable nodes determine only {rank} of the {terms} terms "
-            f"of degree {degree} (collinear or clustered nodes)",
-            "degree",
-        )
-    if cond_eq > CONDITION_LIMIT:
-        raise EstimationError(
-            f"{what}: degree {degree} is numerically unsupported by these nodes: condition "
-            f"number {cond_eq:.3g} exceeds {CONDITION_LIMIT:g}",
-            "degree",
-        )
+    rank, cond_eq = _check_rank(dense.singular_values(legendre / norms), n, degree, what)
 
     rhs = outputs * sw[:, None]
     if basis in FIXED_BASES:

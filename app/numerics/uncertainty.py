@@ -104,7 +104,7 @@ from .models.residual import (
 )
 from .params import FitParams
 from .plate import Measurement
-from .poly import Window, fit_poly
+from .poly import Window, fit_poly, weighted_basis
 from .report import UM_PER_MM
 
 FloatArray = NDArray[np.float64]
@@ -824,7 +824,8 @@ def _standardised(d: FloatArray, ok: BoolArray) -> tuple[FloatArray, FloatArray,
     med = np.median(d[ok], axis=0)
     dev = np.abs(d[ok] - med)
     keep = max(int(dev.shape[0] * 0.98), 3)
-    trimmed = np.sqrt(np.mean(np.sort(dev, axis=0)[:keep] ** 2, axis=0))
+    smallest = np.partition(dev, keep - 1, axis=0)[:keep] if keep < dev.shape[0] else dev
+    trimmed = np.sqrt(np.mean(smallest**2, axis=0))
     s = np.maximum(np.maximum(MAD_SCALE * np.median(dev, axis=0), trimmed), SCALE_FLOOR_UM)
     return np.sum(((d - med) / s) ** 2, axis=1), med, s
 
@@ -925,20 +926,15 @@ def _leave_out(data: NodeData, params: FitParams) -> _LeaveOut:
         q, _ = np.linalg.qr(fit.jacobian)
         e = fit.weighted_residuals[:, None]
         return _LeaveOut(q, e, fit.sqrt_weights, fit.output_scale, U.shape[0])
-    fwd = fit_poly(
-        U,
-        X,
-        w,
-        params.degree,
-        params.basis,
-        index_rows=rows,
-        index_cols=cols,
-        what="polynomial forward",
+    q = weighted_basis(
+        U, w, params.degree, index_rows=rows, index_cols=cols, what="polynomial forward"
     )
+    # The weighted least-squares residuals are the part of the weighted targets outside
+    # the design's span: one projection, no coefficients (the calibration's own fit, in
+    # its own basis, leaves the same residuals to rounding).
     sw = np.sqrt(w)
-    s, t = Window.of(U).normalise(U)
-    q, _ = np.linalg.qr(vander2d(s, t, params.degree, "legendre") * sw[:, None])
-    return _LeaveOut(q, (X - fwd.poly(U)) * sw[:, None], sw, 1.0, U.shape[0])
+    xw = X * sw[:, None]
+    return _LeaveOut(q, xw - q @ (q.T @ xw), sw, 1.0, U.shape[0])
 
 
 def threshold(n: int) -> float:

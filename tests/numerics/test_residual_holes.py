@@ -52,3 +52,47 @@ def test_gcv_residual_sums_with_few_holes_are_the_lattice_fits(share: float) -> 
     assert n == valid.sum() < valid.size
     assert_allclose(rss, expected, rtol=1e-11)
     assert np.argmin(n * rss / (n - edf) ** 2) == np.argmin(n * expected / (n - edf) ** 2)
+
+
+def _dense_solution(smoother: GridSmoother, y: np.ndarray, valid: np.ndarray, lam: float):
+    """(W + λ (D_rowsᵀD_rows ⊗ I + I ⊗ D_colsᵀD_cols)) z = W y, assembled and solved."""
+    rows, cols = valid.shape
+    penalty = np.kron(smoother.Py, np.eye(cols)) + np.kron(np.eye(rows), smoother.Px)
+    system = np.diag(valid.ravel().astype(float)) + lam * penalty
+    return np.linalg.solve(system, np.where(valid, y, 0.0).ravel()).reshape(rows, cols)
+
+
+@pytest.mark.parametrize("share", [0.003, 0.02, FEW_MISSING])
+@pytest.mark.parametrize("lam", [1e-4, 1.0, 1e3])
+def test_the_smoothed_values_with_few_holes_are_the_systems_solution(share, lam) -> None:
+    """A few missing nodes: the k × k correction of the complete lattice's smoother
+    (no iteration) against the assembled system's dense solution."""
+    rng = np.random.default_rng(11)
+    shape = (13, 17)
+    valid = _holes(rng, shape, share)
+    y = rng.normal(0, 1, shape)
+    smoother = GridSmoother(*shape)
+    z0 = smoother._apply(np.where(valid, y, 0.0), lam)
+    exact = smoother._solve_few_missing(z0, valid, lam)
+    assert exact is not None
+    expected = _dense_solution(smoother, y, valid, lam)
+    assert_allclose(exact, expected, rtol=0, atol=1e-10)
+    assert_allclose(smoother._solve(y, valid, lam), expected, rtol=0, atol=1e-10)
+
+
+def test_many_holes_and_an_undetermined_plane_are_solved_iteratively() -> None:
+    """More holes than :data:`FEW_MISSING` take conjugate gradients; so does a pattern
+    whose measured nodes lie on one row, where the k × k system is singular (the
+    plane across the rows is not determined: λ → ∞ leaves it free)."""
+    rng = np.random.default_rng(5)
+    shape = (9, 11)
+    smoother = GridSmoother(*shape)
+    y = rng.normal(0, 1, shape)
+    many = _holes(rng, shape, 0.3)
+    assert_allclose(
+        smoother._solve(y, many, 10.0), _dense_solution(smoother, y, many, 10.0), atol=1e-9
+    )
+    one_row = np.zeros(shape, bool)
+    one_row[4] = True
+    z0 = smoother._apply(np.where(one_row, y, 0.0), 1e3)
+    assert smoother._solve_few_missing(z0, one_row, 1e3) is None

@@ -8,13 +8,13 @@ import pytest
 from app.numerics import uncertainty as unc
 from app.numerics.bases import vander2d
 from app.numerics.crossval import cross_validate
-from app.numerics.errors import ParameterError
+from app.numerics.errors import EstimationError, ParameterError
 from app.numerics.fit import fit
 from app.numerics.lattice import NodeData
 from app.numerics.methods import fit_model
 from app.numerics.params import FitParams
 from app.numerics.plate import Measurement, Plate
-from app.numerics.poly import Window, fit_poly
+from app.numerics.poly import Window, fit_poly, weighted_basis
 from app.numerics.serialize import dump_model, load_model
 from app.numerics.simulate import SimulatedDevice, SimulatedPlate, camera_plate, simulate_plate
 from app.numerics.uncertainty import ALPHA, difference_noise, threshold
@@ -294,11 +294,48 @@ def _one_a_round(data: NodeData, params: FitParams, max_count: int) -> list[tupl
         ),
     ],
 )
-def test_the_first_round_is_the_cross_validation_bit_for_bit(sim, params) -> None:
+def test_the_first_round_is_the_cross_validation(sim, params) -> None:
+    """The lens model's first round is its cross-validation bit for bit (the same
+    memoised fit); the polynomial's takes its residuals by projection instead of the
+    calibration's fit in its own basis: the same to rounding (≤ 1e-8 µm)."""
     data = NodeData.of_measurement(sim.measurement)
     first = unc._leave_out(data, params)
-    np.testing.assert_array_equal(first.held_out(), cross_validate(data, params).forward)
+    expected = cross_validate(data, params).forward
+    if params.method == "radial":
+        np.testing.assert_array_equal(first.held_out(), expected)
+    else:
+        np.testing.assert_allclose(first.held_out(), expected, rtol=0, atol=1e-8)
     np.testing.assert_array_equal(first.leverage, unc._leverage(data, params))
+
+
+def test_the_polynomial_reference_is_refused_as_its_fit_is() -> None:
+    """Projection instead of a fit must not test nodes with a polynomial the plate does
+    not determine: the same refusal, with the same message, as the fit's."""
+    data = NodeData.of_measurement(simulate_plate(Plate(9, 4, 10.0, 10.0), seed=1).measurement)
+    with pytest.raises(EstimationError) as got:
+        unc._leave_out(data, POLY5)
+    with pytest.raises(EstimationError) as fitted:
+        U_, X, w, rows, cols = data.flat()
+        fit_poly(
+            U_, X, w, 5, POLY5.basis, index_rows=rows, index_cols=cols, what="polynomial forward"
+        )
+    assert got.value.message == fitted.value.message
+    assert got.value.message == (
+        "polynomial forward: degree 5 needs at least 6 distinct plate columns with "
+        "measured nodes, got 4"
+    )
+
+
+def test_the_projection_basis_refuses_collinear_nodes_as_the_fit() -> None:
+    t = np.linspace(0.0, 100.0, 40)
+    inputs = np.stack([t, 0.5 * t + 3.0], axis=1)  # every node on one line
+    w = np.ones(t.size)
+    with pytest.raises(EstimationError) as got:
+        weighted_basis(inputs, w, 2, what="polynomial forward")
+    with pytest.raises(EstimationError) as fitted:
+        fit_poly(inputs, inputs, w, 2, "legendre", what="polynomial forward")
+    assert got.value.message == fitted.value.message
+    assert "determine only" in got.value.message
 
 
 def test_nodes_left_out_are_predicted_as_by_a_refit_without_them() -> None:

@@ -13,7 +13,7 @@ import scipy.sparse.linalg
 import scipy.stats
 from numpy.typing import NDArray
 
-from .. import kernel_calls
+from .. import dense, kernel_calls
 from ..errors import ParameterError
 from ..lattice import Lattice
 from .base import BoolArray, FloatArray, freeze
@@ -298,6 +298,9 @@ CG_TOL, CG_MAXIT = 1e-12, 200
 #: Share of missing nodes up to which GCV's residual sum takes the missing nodes' part
 #: off the whole lattice's (Parseval) instead of fitting the lattice for every λ.
 FEW_MISSING = 0.05
+#: Smallest squared pivot of the few-missing-nodes system (relative to its unit
+#: diagonal) below which conjugate gradients solve instead.
+FEW_MISSING_MIN_PIVOT2 = 1e-10
 #: A plate read once: the residuals' white-noise variance is read off the upper
 #: :data:`SPECTRAL_SHARE` of the smoother's spectrum (by penalty) on lattices of at least
 #: :data:`SPECTRAL_MIN_NODES` measured nodes; on smaller ones too few coefficients are left
@@ -361,6 +364,10 @@ class GridSmoother:
         z = self._apply(b, lam)
         if valid.all():
             return z
+        if valid.size - int(valid.sum()) <= FEW_MISSING * valid.size:
+            exact = self._solve_few_missing(z, valid, lam)
+            if exact is not None:
+                return exact
         w = valid.astype(np.float64)
 
         def matvec(v: FloatArray) -> FloatArray:
@@ -384,6 +391,30 @@ class GridSmoother:
             rz = rz_new
         return z
 
+    def _node_basis(self, i: NDArray[np.intp], j: NDArray[np.intp]) -> FloatArray:
+        """(k, rows·cols) the tensor eigenvectors' values at the nodes (i, j): row k is
+        e_kᵀ V, V the (flattened) eigenbasis."""
+        return (self.Vy[i][:, :, None] * self.Vx[j][:, None, :]).reshape(i.size, -1)
+
+    def _solve_few_missing(self, z0: FloatArray, valid: BoolArray, lam: float) -> FloatArray | None:
+        """The smoothed values with a few nodes missing, exactly: the system is
+        (A − E Eᵀ) z = b, A = I + λP the complete lattice's (diagonal in the eigenbasis)
+        and E the missing nodes' columns, so z = A⁻¹(b + E z_E) with
+        (I − Eᵀ A⁻¹ E) z_E = (A⁻¹ b)_E — a k × k system for k missing nodes instead of
+        conjugate gradients (each of whose steps costs an application of A⁻¹).
+        ``z0`` = A⁻¹ b. None if the k × k system is singular (the measured nodes do not
+        determine a plane)."""
+        i, j = np.nonzero(~valid)
+        basis = self._node_basis(i, j)
+        gain = self._gain(lam).ravel()
+        inner = np.eye(i.size) - (basis * gain) @ basis.T
+        factor = dense.cholesky(inner, min_pivot2=FEW_MISSING_MIN_PIVOT2)
+        if factor is None:
+            return None
+        missing = dense.cho_solve(factor, z0[i, j])
+        coeffs = (gain * (missing @ basis)).reshape(z0.shape)
+        return z0 + self.Vy @ coeffs @ self.Vx.T
+
     def _rss_edf(self, y: FloatArray, valid: BoolArray) -> tuple[FloatArray, FloatArray, int]:
         """Residual sum of squares over the measured nodes and effective degrees of
         freedom for every λ of :data:`GCV_LAMBDAS`, and the number of measured nodes.
@@ -402,10 +433,9 @@ class GridSmoother:
             # the whole lattice for every λ (the sums agree to ~1e-14 relative where GCV
             # chooses, ~1e-12 near interpolation).
             i, j = np.nonzero(~valid)
-            fitted = np.einsum(
-                "lkb,kb->lk", np.einsum("ka,lab->lkb", self.Vy[i], gains * coeffs), self.Vx[j]
-            )
-            rss = rss - np.sum((y[i, j] - fitted) ** 2, axis=1)
+            basis = self._node_basis(i, j)  # (k, r·c): the missing nodes' eigenvectors
+            fitted = (basis * coeffs.ravel()) @ gains.reshape(gains.shape[0], -1).T  # (k, L)
+            rss = rss - np.sum((y[i, j][:, None] - fitted) ** 2, axis=0)
         elif missing:
             fitted = self.Vy @ (gains * coeffs) @ self.Vx.T  # every λ at once
             rss = np.sum(np.where(valid, y - fitted, 0.0) ** 2, axis=(1, 2))
