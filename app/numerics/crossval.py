@@ -30,7 +30,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import dense
-from .bases import vander2d
 from .errors import CalibrationError
 from .lattice import NodeData
 from .methods import fit_model
@@ -41,7 +40,7 @@ from .models.grid import GridModel
 from .models.radial import fit_radial_map
 from .params import FitParams
 from .plate import Measurement
-from .poly import Window
+from .poly import weighted_basis
 from .report import UM_PER_MM, figures
 
 FloatArray = NDArray[np.float64]
@@ -149,14 +148,61 @@ def _thin_plate(data: NodeData, params: FitParams) -> CrossValidation:
     return CrossValidation(fwd * UM_PER_MM, inv, rows, cols, "closed form", data.shape)
 
 
+def projection_residuals(Q: FloatArray, values: FloatArray) -> FloatArray:
+    """(m, c) weighted least-squares residuals of weighted ``values`` on the design whose
+    orthonormal basis is ``Q``: their part outside its span, (I − Q Qᵀ) y."""
+    return np.asarray(values - Q @ (Q.T @ values))
+
+
 def held_out_residuals(Q: FloatArray, ew: FloatArray, folds: NDArray[np.int64]) -> FloatArray:
     """(I − H_FF)⁻¹ e_F per fold, for weighted residuals ``ew`` (m, c) of the rows of a
     weighted design with orthonormal basis ``Q`` (m, p); NaN for a fold the rest cannot
     predict (leverage 1).
 
-    By Woodbury, (I − Q_F Q_Fᵀ)⁻¹ = I + Q_F (I − Q_Fᵀ Q_F)⁻¹ Q_Fᵀ: a p × p solve per fold
-    instead of one the size of the fold.
+    By Woodbury, (I − Q_F Q_Fᵀ)⁻¹ = I + Q_F (I − Q_Fᵀ Q_F)⁻¹ Q_Fᵀ: a p × p system per fold
+    instead of one the size of the fold, all folds' systems solved as one batch.
     """
+    k = int(folds.max()) + 1
+    p = Q.shape[1]
+    sizes = np.bincount(folds, minlength=k)
+    if not sizes.all():
+        return _held_out_by_fold(Q, ew, folds)
+    order = np.argsort(folds, kind="stable")
+    q, e = Q[order], ew[order]
+    if sizes.max() <= SMALL_FOLD:
+        # Each fold's Q_Fᵀ Q_F and Q_Fᵀ e_F as sums of its rows' outer products.
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        gram = np.add.reduceat(q[:, :, None] * q[:, None, :], starts, axis=0)
+        rhs = np.add.reduceat(q[:, :, None] * e[:, None, :], starts, axis=0)
+    else:  # a few large folds: one product each
+        bounds = np.cumsum(sizes)
+        gram = np.empty((k, p, p))
+        rhs = np.empty((k, p, ew.shape[1]))
+        for f, (a, b) in enumerate(zip(bounds - sizes, bounds, strict=True)):
+            gram[f] = q[a:b].T @ q[a:b]
+            rhs[f] = q[a:b].T @ e[a:b]
+    inner = np.eye(p) - gram
+    try:
+        lower = np.linalg.cholesky(inner)
+    except np.linalg.LinAlgError:  # a fold not positive definite: fold by fold
+        return _held_out_by_fold(Q, ew, folds)
+    # A pivot near 0: the fold holds a direction no other node constrains.
+    fine = np.min(np.diagonal(lower, axis1=1, axis2=2) ** 2, axis=1) > MIN_PIVOT2
+    inner[~fine] = np.eye(p)  # solved harmlessly, then dropped
+    x = np.linalg.solve(inner, rhs)  # (k, p, c)
+    out = ew + np.einsum("ip,ipc->ic", Q, x[folds])
+    out[~fine[folds]] = np.nan
+    return np.asarray(out)
+
+
+#: Folds of at most this many rows (leave-one-out) have their Gram matrices summed
+#: from the rows' outer products at once; larger ones take one product each.
+SMALL_FOLD = 4
+
+
+def _held_out_by_fold(Q: FloatArray, ew: FloatArray, folds: NDArray[np.int64]) -> FloatArray:
+    """:func:`held_out_residuals`, one fold at a time (large designs, or a fold whose
+    system is not positive definite)."""
     out = np.full_like(ew, np.nan)
     p = Q.shape[1]
     for f in range(int(folds.max()) + 1):
@@ -183,11 +229,14 @@ def _poly(data: NodeData, params: FitParams) -> CrossValidation:
     U, X, w, rows, cols = data.flat()
     sw = np.sqrt(w)
     folds = fold_ids(U.shape[0])
-    out = []
-    for inputs, res in ((U, X - model.forward(U).points), (X, U - model.inverse(X).points)):
-        s, t = Window.of(inputs).normalise(inputs)
-        Q = _orthonormal(vander2d(s, t, params.degree, "legendre") * sw[:, None])
-        out.append(held_out_residuals(Q, res * sw[:, None], folds) / sw[:, None])
+    # Forward: the least-squares residuals themselves, by projection (the same to
+    # rounding as the model's, and bit for bit the misplaced-cross test's first round).
+    # Inverse: the model's own, which may be the forward's exact inverse.
+    Q = weighted_basis(U, w, params.degree)
+    out = [held_out_residuals(Q, projection_residuals(Q, X * sw[:, None]), folds) / sw[:, None]]
+    Q = weighted_basis(X, w, params.degree)
+    res = (U - model.inverse(X).points) * sw[:, None]
+    out.append(held_out_residuals(Q, res, folds) / sw[:, None])
     return CrossValidation(out[0] * UM_PER_MM, out[1], rows, cols, "closed form", data.shape)
 
 

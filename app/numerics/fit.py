@@ -20,12 +20,13 @@ from threadpoolctl import ThreadpoolController
 from .crossval import CrossValidation, cross_validate
 from .errors import CalibrationError, EstimationError
 from .lattice import NodeData
-from .methods import fit_model, fit_model_timed, fitting_scope
+from .methods import fit_model, fit_model_timed
 from .models import CalibrationModel, PolynomialModel, RadialModel
 from .params import FitParams
 from .plate import Measurement
 from .poly import CONDITION_WARN
 from .report import accuracy_report, summary_of
+from .scope import shared_results
 from .selection import select
 from .stability import linnik_test
 from .uncertainty import (
@@ -36,7 +37,6 @@ from .uncertainty import (
     interpolates_every_node,
     reading_noise,
     reference_params,
-    smoothing_scope,
     uncertainty_of,
 )
 
@@ -120,7 +120,7 @@ def fit(
     """
     # A small least-squares problem: BLAS threads only add contention (100× slower
     # when the other core is busy), so the whole fit runs single-threaded.
-    with _blas_controller().limit(limits=1, user_api="blas"), smoothing_scope(), fitting_scope():
+    with _blas_controller().limit(limits=1, user_api="blas"), shared_results():
         return _fit(measurement, params, stability)
 
 

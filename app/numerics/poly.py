@@ -34,6 +34,7 @@ from .bases import (
     vander2d,
 )
 from .errors import EstimationError, ParameterError
+from .scope import content_key, shared
 
 FloatArray = NDArray[np.float64]
 
@@ -382,13 +383,21 @@ def weighted_basis(
     """(N, terms) orthonormal basis Q of the weighted Legendre design of ``degree`` on
     normalised ``inputs``, refused as :func:`fit_poly` refuses the fit (the same
     checks and messages; the equilibrated design's singular values read off its small
-    triangular factor). Q Qᵀ is the fit's hat matrix: residuals without coefficients."""
+    triangular factor). Q Qᵀ is the fit's hat matrix: residuals without coefficients.
+    Read-only, made once per :func:`.scope.shared_results` scope (the misplaced-cross
+    test, the cross-validation and the uncertainty's leverages factor the same design)."""
     _check_support(inputs.shape[0], degree, index_rows, index_cols, what)
-    s, t = Window.of(inputs).normalise(inputs)
-    q, r = np.linalg.qr(vander2d(s, t, degree, "legendre") * np.sqrt(weights)[:, None])
-    # R's columns scaled as the design's: the same singular values as design / norms.
-    _check_rank(dense.singular_values(r / np.linalg.norm(r, axis=0)), inputs.shape[0], degree, what)
-    return np.asarray(q)
+
+    def factor() -> FloatArray:
+        s, t = Window.of(inputs).normalise(inputs)
+        q, r = np.linalg.qr(vander2d(s, t, degree, "legendre") * np.sqrt(weights)[:, None])
+        # R's columns scaled as the design's: the same singular values as design / norms.
+        sv = dense.singular_values(r / np.linalg.norm(r, axis=0))
+        _check_rank(sv, inputs.shape[0], degree, what)
+        q.setflags(write=False)
+        return np.asarray(q)
+
+    return shared("weighted basis", content_key(inputs, weights, degree), factor)
 
 
 def fit_poly(

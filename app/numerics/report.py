@@ -26,6 +26,8 @@ def layout(values: FloatArray, valid: NDArray[np.bool_]) -> list[list[float | No
     """Scatter per-node values into a rows × cols nested list, None where not valid."""
     grid = np.full(valid.shape, np.nan)
     grid[valid] = values
+    if np.isfinite(grid).all():  # a complete plate: nothing to replace
+        return grid.tolist()
     # tolist() makes the Python floats at C speed, and math.isfinite on them is ~20×
     # faster than np.isfinite on numpy scalars (this was half a large plate's fit time).
     return [[v if isfinite(v) else None for v in row] for row in grid.tolist()]

@@ -43,12 +43,13 @@ from .crossval import (
 )
 from .errors import CalibrationError, ParameterError
 from .lattice import NodeData
-from .methods import fit_model, fitting_scope
+from .methods import fit_model
 from .models.base import BoolArray
 from .params import MAX_DEGREE, FitParams
 from .plate import Measurement
 from .poly import FloatArray
 from .report import UM_PER_MM, figures
+from .scope import shared_results
 
 SPEED_POINTS = 50_000
 MAX_CANDIDATES = 64
@@ -198,7 +199,7 @@ def select(
     measurement: Measurement, params: FitParams, candidates: list[dict[str, Any]] | None = None
 ) -> tuple[dict[str, Any], CrossValidation | None]:
     """The selection table and the best candidate's cross-validation (None: no best)."""
-    with threadpool_limits(limits=1, user_api="blas"), fitting_scope():
+    with threadpool_limits(limits=1, user_api="blas"), shared_results():
         return _selection(measurement, params, candidates)
 
 

@@ -66,11 +66,7 @@ cross-validation each.
 
 from __future__ import annotations
 
-import hashlib
 import math
-from collections.abc import Iterator
-from contextlib import contextmanager
-from contextvars import ContextVar
 from dataclasses import dataclass
 from typing import Any
 
@@ -87,6 +83,7 @@ from .crossval import (
     fold_ids,
     held_out_readings,
     held_out_residuals,
+    projection_residuals,
 )
 from .errors import CalibrationError
 from .lattice import Lattice, NodeData
@@ -106,6 +103,7 @@ from .params import FitParams
 from .plate import Measurement
 from .poly import Window, fit_poly, weighted_basis
 from .report import UM_PER_MM
+from .scope import content_key, shared
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -265,9 +263,7 @@ def difference_noise(res: FloatArray, per_axis: bool) -> FloatArray:
 
 
 def _poly_leverage(inputs: FloatArray, w: FloatArray, degree: int) -> FloatArray:
-    s, t = Window.of(inputs).normalise(inputs)
-    q, _ = np.linalg.qr(vander2d(s, t, degree, "legendre") * np.sqrt(w)[:, None])
-    h = np.sum(q**2, axis=1)
+    h = np.sum(weighted_basis(inputs, w, degree) ** 2, axis=1)
     return np.stack([h, h], axis=1)
 
 
@@ -648,56 +644,30 @@ def _systematic(
     return np.asarray(np.maximum(0.0, z[rows, cols] ** 2 - kept * noise_var))
 
 
-#: The fields smoothed in the current :func:`smoothing_scope` (None: none open).
-_smoothed_in_scope: ContextVar[dict[bytes, tuple[FloatArray, tuple[float, float]]] | None] = (
-    ContextVar("smoothed_in_scope", default=None)
-)
-
-
-@contextmanager
-def smoothing_scope() -> Iterator[None]:
-    """Within it (one fit), each field is smoothed once: the misplaced-cross test's last
-    round and the model-error estimate smooth the same held-out residuals when the
-    test's reference is the calibration's own method. Scoped, not a global memo, so
-    that a fit repeated on the same data costs what it costs."""
-    token = _smoothed_in_scope.set({})
-    try:
-        yield
-    finally:
-        _smoothed_in_scope.reset(token)
-
-
 def _smoothed(
     shape: tuple[int, int], rows: IntArray, cols: IntArray, values: FloatArray
 ) -> tuple[FloatArray, tuple[float, float]]:
     """(rows, cols, 2) node values (k, 2) at (rows, cols) smoothed over the lattice, at
     every node (measured or not), and the smoothing λ per coordinate (GCV); read-only,
-    shared within a :func:`smoothing_scope`."""
-    scope = _smoothed_in_scope.get()
-    key = b""
-    if scope is not None:
-        h = hashlib.blake2b(digest_size=16)
-        for arr in (np.asarray(shape), rows, cols, values):
-            h.update(np.ascontiguousarray(arr).tobytes())
-        key = h.digest()
-        hit = scope.get(key)
-        if hit is not None:
-            return hit
-    valid = np.zeros(shape, dtype=bool)
-    valid[rows, cols] = True
-    smoother = grid_smoother(*shape)
-    z = np.zeros((*shape, 2))
-    lambdas = []
-    for c in range(2):
-        grid = np.zeros(shape)
-        grid[rows, cols] = values[:, c]
-        z[..., c], info = smoother.smooth(grid, valid)
-        lambdas.append(float(info["lambda"]))
-    z.setflags(write=False)
-    result = (z, (lambdas[0], lambdas[1]))
-    if scope is not None:
-        scope[key] = result
-    return result
+    made once per :func:`.scope.shared_results` scope (the misplaced-cross test's last
+    round and the model-error estimate smooth the same held-out residuals when the
+    test's reference is the calibration's own method)."""
+
+    def smooth() -> tuple[FloatArray, tuple[float, float]]:
+        valid = np.zeros(shape, dtype=bool)
+        valid[rows, cols] = True
+        smoother = grid_smoother(*shape)
+        z = np.zeros((*shape, 2))
+        lambdas = []
+        for c in range(2):
+            grid = np.zeros(shape)
+            grid[rows, cols] = values[:, c]
+            z[..., c], info = smoother.smooth(grid, valid)
+            lambdas.append(float(info["lambda"]))
+        z.setflags(write=False)
+        return z, (lambdas[0], lambdas[1])
+
+    return shared("smoothed", content_key(np.asarray(shape), rows, cols, values), smooth)
 
 
 # --------------------------------------------------------------------------- outliers
@@ -929,12 +899,11 @@ def _leave_out(data: NodeData, params: FitParams) -> _LeaveOut:
     q = weighted_basis(
         U, w, params.degree, index_rows=rows, index_cols=cols, what="polynomial forward"
     )
-    # The weighted least-squares residuals are the part of the weighted targets outside
-    # the design's span: one projection, no coefficients (the calibration's own fit, in
-    # its own basis, leaves the same residuals to rounding).
+    # The weighted least-squares residuals by projection, no coefficients: the
+    # cross-validation's forward residuals (the calibration's own fit, in its own basis,
+    # leaves the same to rounding).
     sw = np.sqrt(w)
-    xw = X * sw[:, None]
-    return _LeaveOut(q, xw - q @ (q.T @ xw), sw, 1.0, U.shape[0])
+    return _LeaveOut(q, projection_residuals(q, X * sw[:, None]), sw, 1.0, U.shape[0])
 
 
 def threshold(n: int) -> float:

@@ -7,7 +7,7 @@ import pytest
 
 from app.numerics import uncertainty as unc
 from app.numerics.bases import vander2d
-from app.numerics.crossval import cross_validate
+from app.numerics.crossval import cross_validate, fold_ids
 from app.numerics.errors import EstimationError, ParameterError
 from app.numerics.fit import fit
 from app.numerics.lattice import NodeData
@@ -294,18 +294,27 @@ def _one_a_round(data: NodeData, params: FitParams, max_count: int) -> list[tupl
         ),
     ],
 )
-def test_the_first_round_is_the_cross_validation(sim, params) -> None:
-    """The lens model's first round is its cross-validation bit for bit (the same
-    memoised fit); the polynomial's takes its residuals by projection instead of the
-    calibration's fit in its own basis: the same to rounding (≤ 1e-8 µm)."""
+def test_the_first_round_is_the_cross_validation_bit_for_bit(sim, params) -> None:
     data = NodeData.of_measurement(sim.measurement)
     first = unc._leave_out(data, params)
-    expected = cross_validate(data, params).forward
-    if params.method == "radial":
-        np.testing.assert_array_equal(first.held_out(), expected)
-    else:
-        np.testing.assert_allclose(first.held_out(), expected, rtol=0, atol=1e-8)
+    np.testing.assert_array_equal(first.held_out(), cross_validate(data, params).forward)
     np.testing.assert_array_equal(first.leverage, unc._leverage(data, params))
+
+
+def test_the_polynomials_held_out_residuals_are_its_fits() -> None:
+    """The polynomial's forward held-out residuals come from the least-squares
+    residuals by projection: the same to rounding as the calibration's own fit (in its
+    orthogonal basis) leaves, refitted without each fold."""
+    data = NodeData.of_measurement(_misplaced(11).measurement)
+    U_, X, w, rows, _ = data.flat()
+    got = cross_validate(data, POLY5).forward
+    folds = fold_ids(rows.size)
+    expected = np.empty_like(got)
+    for f in range(int(folds.max()) + 1):
+        out = folds == f
+        poly = fit_poly(U_[~out], X[~out], w[~out], 5, POLY5.basis).poly
+        expected[out] = (X[out] - poly(U_[out])) * 1000.0
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-8)
 
 
 def test_the_polynomial_reference_is_refused_as_its_fit_is() -> None:
