@@ -256,8 +256,10 @@ def radial_newton(
 
     Steps go in passes over a block, each point's k-th step in the k-th pass: a point's
     steps are one chain of dependent evaluations and divisions, the points of a pass are
-    independent, and the processor overlaps them (the same arithmetic per point as one
-    point at a time).
+    independent. While most of the block is still iterating (from a fitted inverse's
+    start, the first two passes) a pass steps every point without a branch, the settled
+    ones by selects that keep them, so that the compiler can step several points in
+    one vector instruction; the few points left after that are stepped one by one.
     """
     tf = targets.reshape(2 * targets.shape[0])
     sf = start.reshape(2 * targets.shape[0])
@@ -265,6 +267,8 @@ def radial_newton(
     n_pts = targets.shape[0]
     us = np.empty(BLOCK)
     vs = np.empty(BLOCK)
+    xs = np.empty(BLOCK)
+    ys = np.empty(BLOCK)
     live = np.empty(BLOCK, dtype=np.bool_)
     ok = np.empty(BLOCK, dtype=np.bool_)
     blk = fetch_add(counter, 0)
@@ -274,10 +278,35 @@ def radial_newton(
         for i in range(m):
             us[i] = sf[2 * (lo + i)]
             vs[i] = sf[2 * (lo + i) + 1]
+            xs[i] = tf[2 * (lo + i)]
+            ys[i] = tf[2 * (lo + i) + 1]
             live[i] = True
             ok[i] = False
+        n_live = m
         for _ in range(maxit):
-            left = False
+            if n_live == 0:
+                break
+            if 8 * n_live >= m:
+                n_live = 0
+                for i in range(m):
+                    u = us[i]
+                    v = vs[i]
+                    x, y = _radial(rp, u, v)
+                    j00, j01, j10, j11 = _radial_jacobian(rp, u, v)
+                    det = j00 * j11 - j01 * j10
+                    rx = xs[i] - x
+                    ry = ys[i] - y
+                    du = (j11 * rx - j01 * ry) / det
+                    dv = (j00 * ry - j10 * rx) / det
+                    step = live[i] & (det * orient > 0.0)
+                    us[i] = u + du if step else u
+                    vs[i] = v + dv if step else v
+                    settled = step & (abs(du) <= tol) & (abs(dv) <= tol)
+                    ok[i] = ok[i] | settled
+                    live[i] = step & ~settled
+                    n_live += live[i]
+                continue
+            n_live = 0
             for i in range(m):
                 if not live[i]:
                     continue
@@ -289,8 +318,8 @@ def radial_newton(
                 if not det * orient > 0.0:
                     live[i] = False
                     continue
-                rx = tf[2 * (lo + i)] - x
-                ry = tf[2 * (lo + i) + 1] - y
+                rx = xs[i] - x
+                ry = ys[i] - y
                 du = (j11 * rx - j01 * ry) / det
                 dv = (j00 * ry - j10 * rx) / det
                 us[i] = u + du
@@ -299,9 +328,7 @@ def radial_newton(
                     ok[i] = True
                     live[i] = False
                 else:
-                    left = True
-            if not left:
-                break
+                    n_live += 1
         for i in range(m):
             n = lo + i
             if ok[i]:

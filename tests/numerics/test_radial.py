@@ -317,3 +317,64 @@ def test_the_variance_factor_is_the_diagonal_of_the_squared_smoother() -> None:
         got = smoother.variance_factor(lam).ravel()
         assert_allclose(got, np.diag(S @ S.T), rtol=1e-10)
         assert np.all(got <= np.diag(S) + 1e-15)
+
+
+def _newton_reference(radial, targets, start, orient, tol, maxit):
+    """Point-by-point Newton on the map's numpy Jacobian, the kernel's rule: a step is
+    taken while det J keeps ``orient``, the point settles when both step components are
+    within ``tol``, fails after ``maxit`` steps."""
+    out = np.full_like(targets, np.nan)
+    for n, (t, u) in enumerate(zip(targets, start, strict=True)):
+        u = u.copy()
+        for _ in range(maxit):
+            jac = radial.jacobian(u[None])[0]
+            with np.errstate(invalid="ignore"):  # a NaN start
+                det = np.linalg.det(jac)
+            if not det * orient > 0:
+                break
+            du = np.linalg.solve(jac, t - radial(u[None])[0])
+            u = u + du
+            if np.all(np.abs(du) <= tol):
+                out[n] = u
+                break
+    return out
+
+
+def test_the_newton_kernel_settles_each_point_as_one_at_a_time() -> None:
+    """A block that needs two steps nearly everywhere (a fitted inverse's start), a few
+    points from far away (more passes, stepped one by one), points beyond the lens's fold
+    (det J changes sign: not solved) and a NaN start, against point-by-point Newton."""
+    from app.numerics import kernel_calls
+    from app.numerics.models.radial import RadialMap
+
+    radial = RadialMap(
+        (0.5, -0.3),
+        20.0,
+        (-0.12, 0.0, 0.0),
+        None,
+        np.array([[100.0, 50.0, 0.2], [80.0, -0.3, 50.0]]),
+    )
+    orient = radial.orientation()
+    rng = np.random.default_rng(3)
+    u = rng.uniform(-15.0, 15.0, (3000, 2))
+    targets = radial(u)
+    start = u + rng.normal(0.0, 1e-3, u.shape)  # the near start of a fitted inverse
+    start[::97] = u[::97] + rng.normal(0.0, 3.0, (start[::97].shape[0], 2))  # far starts
+    # Between the fold (radial slope 1 + 3 k1 r² = 0, r = 1.67 scales) and f = 0
+    # (r = 2.89): det J < 0 there, so no step is taken.
+    angle = rng.uniform(0.0, 2 * np.pi, 60)
+    radius = 20.0 * rng.uniform(1.9, 2.7, 60)
+    beyond = np.array(radial.center) + radius[:, None] * np.stack(
+        [np.cos(angle), np.sin(angle)], axis=1
+    )
+    targets = np.concatenate([targets, radial(beyond)])
+    start = np.concatenate([start, beyond + 0.5])
+    start[5] = np.nan
+    tol, maxit = 1e-9, 30
+    got, bad = kernel_calls.radial_newton(
+        targets, start, radial, orient=orient, tol=tol, maxit=maxit
+    )
+    expected = _newton_reference(radial, targets, start, orient, tol, maxit)
+    assert_allclose(got, expected, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(bad, np.isnan(expected).any(axis=1))
+    assert bad[5] and bad[-60:].all() and not bad[:3000][np.arange(3000) != 5].any()
