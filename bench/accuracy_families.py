@@ -14,6 +14,9 @@ here, independently of that code, so that tuning to the simulator shows:
   corner, decentred, in pixels (250 px/mm) — not the Brown–Conrady polynomial the radial
   model fits;
 - **moustache lenses**: r (1 − 0.04 ρ² + 0.035 ρ⁴), decentred;
+- **fisheye lenses**: equidistant, r_d = f·atan(r/f), 90° and 120° across the diagonal,
+  decentred — the lens model fits the forward map, not its inverse (``auto`` then takes
+  the exact inverse);
 - **astronomical detectors** in the manner of FITS SIP: a skewed linear map to 15 µm pixels
   plus a random polynomial distortion of total order 2–4, a few pixels at the corners,
   on 11 × 21 and 21 × 41 plates over 120 × 60 mm.
@@ -23,7 +26,7 @@ frame), read once and five times, 1 µm noise; peers and error measure as in
 ``accuracy_methods`` (scipy's thin-plate RBF interpolating and smoothed by leave-one-out,
 scikit-image's polynomial of the best order by true error). Ratio = auto / best peer.
 
-    .venv/bin/python bench/accuracy_families.py          # every family (about 2.5 minutes)
+    .venv/bin/python bench/accuracy_families.py          # every family (about 2 minutes)
     .venv/bin/python bench/accuracy_families.py grf      # the cases whose name contains it
 """
 
@@ -139,6 +142,24 @@ def moustache_lens(plate: Plate) -> Device:
     return Device(250.0, fn)
 
 
+def fisheye_lens(plate: Plate, fov_deg: float) -> Device:
+    """An equidistant fisheye, r_d = f·atan(r/f), ``fov_deg`` across the plate's
+    diagonal, decentred: Brown–Conrady's polynomial in r² follows its tangent-like
+    forward map (pixels → mm) far better than the arctangent-like inverse."""
+    _, x1, _, y1 = plate.extent
+    f = math.hypot(x1, y1) / math.tan(math.radians(fov_deg / 2))
+    centre = np.array([0.4, -0.3])
+    aff = _affine(250.0, (2000.0, 1500.0), 0.01, 0.0)
+
+    def fn(p: np.ndarray) -> np.ndarray:
+        q = p - centre
+        r = np.sqrt(np.sum(q * q, axis=-1, keepdims=True))
+        shrink = np.where(r > 0, f * np.arctan(r / f) / np.maximum(r, 1e-300), 1.0)
+        return aff(centre + q * shrink)
+
+    return Device(250.0, fn)
+
+
 def sip_detector(plate: Plate, seed: int) -> Device:
     """An astronomical detector in the manner of FITS SIP: a skewed linear map to pixels
     (15 µm, 66.7 px/mm) plus a polynomial distortion of total order 2–4 with a few
@@ -172,6 +193,8 @@ def cases() -> list[am.Case]:
             ("division 3%", division_lens(plate, 0.03)),
             ("division 10%", division_lens(plate, 0.10)),
             ("moustache", moustache_lens(plate)),
+            ("fisheye 90°", fisheye_lens(plate, 90.0)),
+            ("fisheye 120°", fisheye_lens(plate, 120.0)),
         ):
             out += [
                 am.Case(f"{name} {rows}x{cols}", plate, dev, ell, rows + ell)  # type: ignore[arg-type]

@@ -322,6 +322,13 @@ def get_drift(
                         "candidates": [
                             {"label": "poly 5", "fit": {"R_max": 2.1}, "heldout": {"R_max": 3.4}}
                         ],
+                        "inverse": {
+                            "mode": "fit",
+                            "unit": "device",
+                            "fitted_s_R": 1.9,
+                            "exact_s_R": 1.9,
+                            "rule": "the best candidate's inverse is its exact inverse …",
+                        },
                     }
                 }
             }

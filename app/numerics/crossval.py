@@ -22,7 +22,7 @@ residuals also carry its cells' error between the nodes, which its hole filling 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import Any
 
@@ -80,6 +80,10 @@ class CrossValidation:
     method: str  # "closed form", "linearised" or "refit"
     shape: tuple[int, int]  # the plate's (rows, cols)
 
+    def with_inverse(self, inverse: FloatArray) -> CrossValidation:
+        """The same forward residuals with ``inverse`` as the inverse's."""
+        return replace(self, inverse=inverse)
+
     @property
     def squared_forward(self) -> FloatArray:
         """(n,) |forward residual|², µm² (inf where a node could not be predicted)."""
@@ -114,15 +118,60 @@ class CrossValidation:
 def cross_validate(data: NodeData, params: FitParams) -> CrossValidation:
     """Held-out residuals of the method ``params`` names (never ``auto``).
 
+    With ``inverse="exact"`` the inverse's held-out residuals are the exact inverse's
+    (:func:`exact_inverse_held_out`; refitted folds solve their own), not the fitted
+    inverse's that starts it.
+
     Raises the :class:`CalibrationError` of a fold's fit when a fold cannot be fitted.
     """
     if params.method == "poly":
-        return _poly(data, params)
-    if params.method == "radial":
-        return _radial(data, params)
-    if params.method == "combined" and params.residual_interpolant == "tps":
-        return _thin_plate(data, params)
-    return _refit(data, params)
+        cv = _poly(data, params)
+    elif params.method == "radial":
+        cv = _radial(data, params)
+    elif params.method == "combined" and params.residual_interpolant == "tps":
+        cv = _thin_plate(data, params)
+    else:
+        return _refit(data, params)
+    if params.inverse == "exact":
+        return cv.with_inverse(exact_inverse_held_out(fit_model(data, params), data, cv.forward))
+    return cv
+
+
+#: Central-difference step of the forward map's Jacobian, as a share of the plate's
+#: extent in device units.
+JACOBIAN_STEP = 1e-6
+
+
+def forward_jacobian(model: CalibrationModel, U: FloatArray) -> FloatArray:
+    """(n, 2, 2) ∂x/∂u of ``model``'s forward map at device points ``U`` (mm per device
+    unit), by central differences: one rule for every method (a bilinear table's slope
+    at a node is its neighbouring cells' mean)."""
+    h = JACOBIAN_STEP * max(float(np.ptp(U[:, 0])), float(np.ptp(U[:, 1])), 1e-300)
+    jac = np.empty((U.shape[0], 2, 2))
+    for k in range(2):
+        step = np.zeros(2)
+        step[k] = h
+        ahead = model.forward(U + step).points
+        behind = model.forward(U - step).points
+        jac[:, :, k] = (ahead - behind) / (2.0 * h)
+    return jac
+
+
+def exact_inverse_held_out(
+    model: CalibrationModel, data: NodeData, forward_um: FloatArray
+) -> FloatArray:
+    """(n, 2) held-out residuals, device units, of the exact inverse, from the forward
+    held-out residuals ``forward_um`` (µm): a fold's fit F₋ misses node i by
+    r = x_i − F₋(u_i), so its exact inverse at x_i is u_i + J⁻¹ r to first order (J the
+    forward's slope at the node) and the held-out residual u_i − F₋⁻¹(x_i) is −J⁻¹ r."""
+    U = data.flat()[0]
+    jac = forward_jacobian(model, U)
+    r = forward_um / UM_PER_MM
+    det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        du = (jac[:, 1, 1] * r[:, 0] - jac[:, 0, 1] * r[:, 1]) / det
+        dv = (jac[:, 0, 0] * r[:, 1] - jac[:, 1, 0] * r[:, 0]) / det
+    return np.asarray(-np.stack([du, dv], axis=1))
 
 
 #: Above this many nodes a thin-plate map's folds hold its base fixed and take the

@@ -38,6 +38,7 @@ from .crossval import (
     MIN_REPETITIONS,
     CrossValidation,
     cross_validate,
+    exact_inverse_held_out,
     repetition_errors,
     scheme,
 )
@@ -242,7 +243,7 @@ def _selection(
         rows_out.append({**row, "index": i, "complexity": complexity(p, n)})
         cvs.append(cv)
     best = _best(rows_out, cvs, _tie_break(measurement, resolved, rows_out))
-    table = {
+    table: dict[str, Any] = {
         "scheme": scheme(n),
         "nodes": n,
         "unit": "um",
@@ -251,8 +252,51 @@ def _selection(
         "best": None
         if best is None
         else {"label": rows_out[best]["label"], "params": rows_out[best]["params"]},
+        "inverse": None,
     }
-    return table, None if best is None else cvs[best]
+    if best is None:
+        return table, None
+    cv = cvs[best]
+    assert cv is not None
+    if params.inverse == "fit":
+        choice, exact = _inverse_choice(data, resolved[best], cv)
+        table["inverse"] = choice
+        if choice["mode"] == "exact":
+            table["best"]["params"] = {**rows_out[best]["params"], "inverse": "exact"}
+            cv = cv.with_inverse(exact)
+    return table, cv
+
+
+INVERSE_RULE = (
+    "the best candidate's inverse is its exact inverse (Newton on the forward map) "
+    "when the fitted inverse's mean squared held-out error exceeds the exact inverse's "
+    "(the forward's held-out residuals through the forward's slope at each node) by "
+    "more than the standard error of their paired difference; otherwise the fitted "
+    "inverse, which is faster"
+)
+
+
+def _inverse_choice(
+    data: NodeData, p: FitParams, cv: CrossValidation
+) -> tuple[dict[str, Any], FloatArray]:
+    """Whether the best candidate's fitted inverse is significantly worse than its exact
+    inverse at held-out nodes (a lens model's inverse of a strong fisheye: Brown–Conrady
+    fits the tangent-like forward map, not its arctangent-like inverse), with the exact
+    inverse's held-out residuals (device units)."""
+    exact = exact_inverse_held_out(fit_model(data, p), data, cv.forward)
+    ok = np.isfinite(cv.inverse).all(axis=1) & np.isfinite(exact).all(axis=1)
+    fitted_sq = np.sum(cv.inverse[ok] ** 2, axis=1)
+    exact_sq = np.sum(exact[ok] ** 2, axis=1)
+    d = fitted_sq - exact_sq
+    n = int(ok.sum())
+    worse = n > 1 and float(d.mean()) > float(d.std(ddof=1)) / math.sqrt(n)
+    return {
+        "mode": "exact" if worse else "fit",
+        "unit": "device",
+        "fitted_s_R": float(np.sqrt(fitted_sq.mean())) if n else None,
+        "exact_s_R": float(np.sqrt(exact_sq.mean())) if n else None,
+        "rule": INVERSE_RULE,
+    }, exact
 
 
 TieBreak = Callable[[list[int]], int]

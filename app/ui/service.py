@@ -656,6 +656,11 @@ class SelectionView:
     tie_rule: str
     chosen: str | None
     rows: list[SelectionRow]
+    #: How the chosen candidate's inverse was chosen (``table.inverse``): the mode and
+    #: the two held-out s_R, device units; None where the profile fixed the mode.
+    inverse_mode: str | None = None
+    inverse_fitted_s_r: float | None = None
+    inverse_exact_s_r: float | None = None
 
     @property
     def repetition_check(self) -> bool:
@@ -721,12 +726,18 @@ def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
                 map_alternative_of=alternative_of,
             )
         )
+    inverse = table.get("inverse")
+    inverse = inverse if isinstance(inverse, Mapping) else {}
+    mode = inverse.get("mode")
     return SelectionView(
         scheme=str(table.get("scheme") or ""),
         nodes=table.get("nodes") if isinstance(table.get("nodes"), int) else None,
         tie_rule=str(table.get("tie_rule") or ""),
         chosen=chosen,
         rows=rows,
+        inverse_mode=mode if mode in ("fit", "exact") else None,
+        inverse_fitted_s_r=_number(inverse.get("fitted_s_R")),
+        inverse_exact_s_r=_number(inverse.get("exact_s_R")),
     )
 
 

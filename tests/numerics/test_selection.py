@@ -328,3 +328,81 @@ def test_the_nodes_where_candidates_disagree_most_are_left_out() -> None:
     out = _disputed({0: smooth, 1: follows}, common)
     assert sorted(map(tuple, np.argwhere(out).tolist())) == [(3, 4), (7, 7)]
     assert not _disputed({0: smooth[:7, :7], 1: follows[:7, :7]}, common[:7, :7]).any()
+
+
+def _fisheye_plate(repetitions: int, seed: int = 4):
+    """An equidistant fisheye (r_d = f·atan(r/f), 120° across the diagonal) on a
+    17 × 25 camera plate: Brown–Conrady fits its tangent-like forward map (pixels → mm)
+    far better than its arctangent-like inverse."""
+    from app.numerics.simulate import camera_plate
+
+    plate = camera_plate(17, 25)
+    _, x1, _, y1 = plate.extent
+    f = np.hypot(x1, y1) / np.tan(np.radians(60.0))
+    centre = np.array([0.4, -0.3])
+
+    class Fisheye:
+        scale = 250.0
+
+        @staticmethod
+        def distort(xy: np.ndarray) -> np.ndarray:
+            q = np.asarray(xy, dtype=float) - centre
+            r = np.hypot(q[..., 0], q[..., 1])[..., None]
+            shrink = np.where(r > 0, f * np.arctan(r / f) / np.maximum(r, 1e-300), 1.0)
+            return (centre + q * shrink) * 250.0 + np.array([2000.0, 1500.0])
+
+    device = Fisheye()
+    sim = simulate_plate(plate, device, repetitions=repetitions, noise_um=1.0, seed=seed)
+    return plate, device, sim
+
+
+def test_auto_takes_the_exact_inverse_where_the_fitted_one_is_worse() -> None:
+    plate, device, sim = _fisheye_plate(5)
+    result = fit(sim.measurement, FitParams(method="auto", outliers="keep"))
+    table = result.report["selection"]
+    assert table["best"]["label"].startswith("radial 4")
+    choice = table["inverse"]
+    assert choice["mode"] == "exact" and table["best"]["params"]["inverse"] == "exact"
+    assert choice["fitted_s_R"] > 3 * choice["exact_s_R"]
+    assert result.params.inverse == "exact" and result.model.inverse_mode == "exact"
+    # the headline inverse figure is the exact inverse's held-out one
+    assert result.report["heldout"]["inverse"]["s_R"] == pytest.approx(choice["exact_s_R"])
+    xy = points_on_plate(plate, 20_000, seed=1)
+    uv = device.distort(xy)
+    exact = np.hypot(*(result.model.inverse(xy).points - uv).T) / 250.0 * 1e3  # µm
+    fitted = np.hypot(*(result.model.inverse(xy, exact=False).points - uv).T) / 250.0 * 1e3
+    assert np.sqrt(np.mean(exact**2)) < 0.6 < 3.0 < np.sqrt(np.mean(fitted**2))
+
+
+def test_auto_keeps_the_fitted_inverse_where_it_is_as_good(bump_device) -> None:
+    """A film scanner's polynomial inverse is as good as the exact one: the faster stays;
+    a profile that fixes the exact inverse leaves nothing to choose."""
+    result = fit(bump_device.measurement, FitParams(method="auto"))
+    assert result.report["selection"]["inverse"]["mode"] == "fit"
+    assert result.params.inverse == "fit"
+    fixed = fit(bump_device.measurement, FitParams(method="auto", inverse="exact"))
+    assert fixed.report["selection"]["inverse"] is None
+    assert fixed.params.inverse == "exact"
+
+
+def test_the_exact_inverses_held_out_residuals_are_the_refitted_folds() -> None:
+    """Linearised from the forward's held-out residuals, against each fold refitted and
+    its own exact inverse solved at the held-out node (a lens model, leave-one-out)."""
+    from app.numerics.crossval import cross_validate, fold_ids
+    from app.numerics.lattice import NodeData
+    from app.numerics.simulate import camera_plate
+
+    plate = camera_plate(5, 7)
+    device = SimulatedDevice.camera_lens("brown-wide", plate)
+    data = NodeData.of_measurement(simulate_plate(plate, device, noise_um=1.0, seed=2).measurement)
+    params = FitParams(method="radial", inverse="exact")
+    got = cross_validate(data, params).inverse
+    U, X, _, rows, cols = data.flat()
+    folds = fold_ids(rows.size)
+    expected = np.empty_like(got)
+    for f in range(int(folds.max()) + 1):
+        out = folds == f
+        model = fit_model(data.without(rows[out], cols[out]), params)
+        expected[out] = U[out] - model.inverse(X[out]).points
+    # the fold fits differ a little from the full one (its slope, its linearised folds)
+    assert_allclose(got, expected, rtol=0.05, atol=2e-3 * np.abs(expected).max())

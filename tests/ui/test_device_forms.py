@@ -423,6 +423,13 @@ def test_an_auto_calibration_shows_its_selection_table(
     chosen = [label.strip() for cls, label in rows if cls == ' class="chosen"']
     assert chosen == [table["best"]["label"]]
     assert f"Chosen: <strong>{table['best']['label']}</strong>" in page
+    inverse = table["inverse"]
+    shown = "exact (Newton on the forward map)" if inverse["mode"] == "exact" else "fitted"
+    assert (
+        f"Inverse: <strong>{shown}</strong> — held-out s<sub>R</sub> of the fitted inverse "
+        f"{inverse['fitted_s_R']:.4g}, of the exact inverse {inverse['exact_s_R']:.4g} "
+        "(device units)"
+    ) in page
     best = next(c for c in table["candidates"] if c["label"] == table["best"]["label"])
     cv = best["cv"]["forward"]
     assert f"{cv['s_R']:.2f} ± {cv['s_R_stderr']:.2f}" in section.group(0)
