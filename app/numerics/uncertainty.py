@@ -791,13 +791,26 @@ def _standardised(d: FloatArray, ok: BoolArray) -> tuple[FloatArray, FloatArray,
     without the largest 2 % (honest about tails heavier than a normal's, which a
     distortion faster than the plate step gives a clean plate), floored at
     SCALE_FLOOR_UM (on noise-free data every residual is rounding)."""
-    med = np.median(d[ok], axis=0)
-    dev = np.abs(d[ok] - med)
-    keep = max(int(dev.shape[0] * 0.98), 3)
-    smallest = np.partition(dev, keep - 1, axis=0)[:keep] if keep < dev.shape[0] else dev
-    trimmed = np.sqrt(np.mean(smallest**2, axis=0))
-    s = np.maximum(np.maximum(MAD_SCALE * np.median(dev, axis=0), trimmed), SCALE_FLOOR_UM)
+    kept = d[ok]
+    n = kept.shape[0]
+    if n == 0:  # nothing predicted: nothing stands out
+        return np.zeros(d.shape[0]), np.zeros(2), np.full(2, SCALE_FLOOR_UM)
+    middle = sorted({(n - 1) // 2, n // 2})
+    med = _middle(np.partition(kept, middle, axis=0), middle)
+    dev = np.abs(kept - med)
+    keep = min(max(int(n * 0.98), 3), n)
+    # One partition for both: the middle (the MAD) and the smallest 98 % (the trimmed RMS).
+    part = np.partition(dev, sorted({*middle, keep - 1}), axis=0)
+    trimmed = np.sqrt(np.mean(part[:keep] ** 2, axis=0))
+    s = np.maximum(np.maximum(MAD_SCALE * _middle(part, middle), trimmed), SCALE_FLOOR_UM)
     return np.sum(((d - med) / s) ** 2, axis=1), med, s
+
+
+def _middle(part: FloatArray, middle: list[int]) -> FloatArray:
+    """The column medians of an array partitioned at its ``middle`` position(s)."""
+    return np.asarray(
+        part[middle[0]] if len(middle) == 1 else (part[middle[0]] + part[middle[1]]) / 2
+    )
 
 
 @dataclass(frozen=True)
