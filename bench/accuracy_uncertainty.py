@@ -6,7 +6,8 @@
    print the RMS of error / stated uncertainty (1 is honest; the target is 0.6–1.6) and the
    share of points within 2.5 σ (target ≥ 80 %).
 2. False alarms: clean plates (no misplaced cross), the share with at least one node listed
-   (the test's designed plate-level rate is 1 %).
+   (the test's designed plate-level rate is 1 %): the 13 × 20 scanner, then small lens and
+   scanner plates, where the reference model misfits a little.
 3. Detection: plates with three crosses 40 µm off, the share where exactly those are listed.
 
     .venv/bin/python bench/accuracy_uncertainty.py            # about two minutes
@@ -121,6 +122,35 @@ def outlier_rates(plates: int) -> tuple[float, float, float]:
     return alarms / plates, exact / (plates // 4 or 1), time.perf_counter() - t0
 
 
+#: Clean plates of other devices: the test's false-alarm rate where the reference model
+#: itself misfits a little (a lens model's forward map is the inverse of the lens's
+#: Brown–Conrady distortion, which it approximates) and on small plates.
+FALSE_ALARM_CASES = [
+    ("lens brown-barrel", camera_plate(5, 7), 1, {"method": "radial"}),
+    ("lens brown-wide", camera_plate(9, 13), 5, {"method": "radial"}),
+    ("film scanner", Plate(9, 9, 20.0, 20.0), 5, {"method": "poly", "degree": 3}),
+]
+
+
+def false_alarm_rows(plates: int) -> list[str]:
+    rows = []
+    for name, plate, reps, params in FALSE_ALARM_CASES:
+        dev = device(name, plate)
+        alarms = sum(
+            bool(
+                fit(
+                    simulate_plate(plate, dev, repetitions=reps, seed=50_000 + seed).measurement,
+                    FitParams(**params),
+                ).report["outliers"]
+            )
+            for seed in range(plates)
+        )
+        label = f"{name} {plate.rows}×{plate.cols} ℓ={reps} {params['method']}"
+        share = f"{alarms / plates:.1%}"
+        rows.append(f"  {label:<36} {plates} clean plates → {share} with a false alarm")
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--seeds", type=int, default=3, help="plates per calibration case")
@@ -144,6 +174,9 @@ def main() -> None:
     n_bad = args.plates // 4 or 1
     print(f"false alarm; {n_bad} plates with 3 crosses 40 µm off → {detected:.1%} listed")
     print(f"exactly ({seconds:.0f} s)")
+    print("other clean plates:")
+    for line in false_alarm_rows(args.plates):
+        print(line)
 
 
 if __name__ == "__main__":
