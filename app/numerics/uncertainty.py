@@ -704,6 +704,8 @@ class _Round:
     lambdas: tuple[float, float] | None
     centre: FloatArray  # (2,)
     scale: FloatArray  # (2,)
+    #: (rows, cols, 2, 2) :func:`_equaliser` of the plate (None: the identity)
+    equaliser: FloatArray | None
 
     def put_back(
         self, residual: FloatArray, leverage: FloatArray, rows: IntArray, cols: IntArray
@@ -717,7 +719,7 @@ class _Round:
         weight on the node's own value. A_ss is the complete lattice's (exact away from
         holes; near them the true weight is larger, so this errs towards confirming).
         """
-        d = residual - self.trend[rows, cols]
+        d = _equalised(self.equaliser, residual, rows, cols) - self.trend[rows, cols]
         if self.lambdas is not None:
             d = d * (1.0 - _own_weight(self.trend.shape[:2], self.lambdas, rows, cols))
         d = _shrink(d, leverage)
@@ -748,8 +750,82 @@ def _shrink(d: FloatArray, leverage: FloatArray) -> FloatArray:
     return d * np.sqrt(np.clip(1.0 - leverage, 0.05, 1.0))
 
 
+def _equaliser(data: NodeData) -> FloatArray | None:
+    """(rows, cols, 2, 2) per node M = A·∂u/∂x: a plate residual at the node (mm) to
+    the plate residual the same error in device units makes at the plate's mean slope
+    (A = the mean ∂u/∂x's inverse).
+
+    The readings' noise is the device's, the same in device units everywhere, so in
+    plate units it follows the local scale: a wide-angle lens or a fisheye compresses
+    its rim, where the same noise is up to 4× more µm on the plate, and one robust scale
+    for the whole plate took the rim's noise for misplaced crosses (3 % of clean
+    wide-angle plates read five times, against the designed 1 %). ∂u/∂x from the node
+    means' central differences along the lattice (one-sided at the edges; the mean
+    slope where a neighbour is missing): no fit, and its noise is the readings' over two
+    plate steps."""
+    U, _, _, rows, cols = data.flat()
+    shape = data.shape
+    if min(shape) < 2:
+        return None
+    grid_u = np.full((*shape, 2), np.nan)
+    grid_u[rows, cols] = U
+    lat = data.lattice
+    # (rows, cols, 2): ∂(u, v)/∂x along the columns, ∂(u, v)/∂y along the rows
+    along_x = _differences(grid_u, 1) / lat.step_x
+    along_y = _differences(grid_u, 0) / lat.step_y
+    fine = np.isfinite(along_x).all(axis=2) & np.isfinite(along_y).all(axis=2)
+    if not fine.any():
+        return None
+    if fine.all():
+        mx, my = along_x.reshape(-1, 2).mean(axis=0), along_y.reshape(-1, 2).mean(axis=0)
+    else:
+        mx, my = along_x[fine].mean(axis=0), along_y[fine].mean(axis=0)
+        along_x[~fine], along_y[~fine] = mx, my
+    mean = np.column_stack([mx, my])  # the plate's mean ∂u/∂x
+    if not abs(np.linalg.det(mean)) > 0:
+        return None
+    a = np.linalg.inv(mean)
+    m = np.empty((*shape, 2, 2))
+    for i in range(2):  # A·slope, written out: a batch of 2 × 2 products is slow
+        m[..., i, 0] = a[i, 0] * along_x[..., 0] + a[i, 1] * along_x[..., 1]
+        m[..., i, 1] = a[i, 0] * along_y[..., 0] + a[i, 1] * along_y[..., 1]
+    # A nearly uniform scale (a scanner, a table) has nothing to equalise: the residuals
+    # stay as they are, and the last round's trend is the model-error estimate's own.
+    if np.max(np.abs(m - np.eye(2))) <= EQUALISE_MIN:
+        return None
+    return m
+
+
+def _differences(grid: FloatArray, axis: int) -> FloatArray:
+    """Central differences of ``grid`` along ``axis`` (rows 0, columns 1) per lattice
+    step, one-sided at the two ends."""
+    a = np.moveaxis(grid, axis, 0)
+    out = np.empty_like(a)
+    out[1:-1] = (a[2:] - a[:-2]) / 2.0
+    out[0] = a[1] - a[0]
+    out[-1] = a[-1] - a[-2]
+    return np.moveaxis(out, 0, axis)
+
+
+#: Largest departure of :func:`_equaliser` from the identity that is left alone.
+EQUALISE_MIN = 0.01
+
+
+def _equalised(m: FloatArray | None, d: FloatArray, rows: IntArray, cols: IntArray) -> FloatArray:
+    """(k, 2) residuals ``d`` at (rows, cols) through the nodes' :func:`_equaliser`."""
+    if m is None:
+        return d
+    at = m[rows, cols]
+    return np.stack([at[:, c, 0] * d[:, 0] + at[:, c, 1] * d[:, 1] for c in range(2)], axis=1)
+
+
 def _scores(
-    e: FloatArray, rows: IntArray, cols: IntArray, shape: tuple[int, int], leverage: FloatArray
+    e: FloatArray,
+    rows: IntArray,
+    cols: IntArray,
+    shape: tuple[int, int],
+    leverage: FloatArray,
+    equaliser: FloatArray | None,
 ) -> _Round:
     """t = Σ_c (d_c / s_c)² per node, d the held-out residual (``e``, (n, 2) µm at the
     nodes (rows, cols) of a plate of ``shape``) less its smooth trend over the plate,
@@ -767,6 +843,8 @@ def _scores(
     the smoothing does not follow.
     """
     ok: BoolArray = np.asarray(np.isfinite(e).all(axis=1))
+    # At the plate's mean scale, where the noise is the same everywhere.
+    e = _equalised(equaliser, e, rows, cols)
     trend: FloatArray = np.zeros((*shape, 2))
     lambdas = None
     apart = e
@@ -782,7 +860,9 @@ def _scores(
     d = _shrink(e - trend[rows, cols], leverage)
     t, med, s = _standardised(d, ok)
     source, _, _ = _standardised(_shrink(apart, leverage), ok)
-    return _Round(np.where(ok, t, 0.0), np.where(ok, source, 0.0), trend, lambdas, med, s)
+    return _Round(
+        np.where(ok, t, 0.0), np.where(ok, source, 0.0), trend, lambdas, med, s, equaliser
+    )
 
 
 def _standardised(d: FloatArray, ok: BoolArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -1026,6 +1106,7 @@ def find_outliers(
     when no node exceeds the threshold.
     """
     full = _leave_out(data, params)
+    equaliser = _equaliser(data)
     _, _, _, rows0, cols0 = data.flat()
     index = np.full(data.shape, -1, dtype=np.int64)
     index[rows0, cols0] = np.arange(rows0.size)
@@ -1036,7 +1117,7 @@ def find_outliers(
     e, rows, cols, leverage = full.held_out(), rows0, cols0, full.leverage
     cv: CrossValidation | None = None
     while True:
-        rnd = _scores(e, rows, cols, data.shape, leverage)
+        rnd = _scores(e, rows, cols, data.shape, leverage, equaliser)
         n = int(rnd.t.size)
         if n < 4:
             break

@@ -16,6 +16,26 @@ def node_data(sim: SimulatedPlate, weights: str = "uniform") -> NodeData:
     return NodeData.of_measurement(sim.measurement, weights)
 
 
+class Fisheye:
+    """An equidistant fisheye in pixels (250 px/mm at the centre), r_d = f·atan(r/f) with
+    ``fov_deg`` across the plate's diagonal, decentred: its rim is compressed, so the
+    readings' pixel noise is up to 4× more µm on the plate there (120°), and
+    Brown–Conrady follows its tangent-like forward map far better than its inverse."""
+
+    scale = 250.0
+
+    def __init__(self, plate: Plate, fov_deg: float) -> None:
+        _, x1, _, y1 = plate.extent
+        self.f = float(np.hypot(x1, y1) / np.tan(np.radians(fov_deg / 2)))
+        self.centre = np.array([0.4, -0.3])
+
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        q = np.asarray(xy, dtype=float) - self.centre
+        r = np.hypot(q[..., 0], q[..., 1])[..., None]
+        shrink = np.where(r > 0, self.f * np.arctan(r / self.f) / np.maximum(r, 1e-300), 1.0)
+        return (self.centre + q * shrink) * self.scale + np.array([2000.0, 1500.0])
+
+
 @pytest.fixture(scope="module")
 def scanner() -> SimulatedPlate:
     """A 15 × 17 plate on a film scanner (counts), 1 µm noise, a few holes."""

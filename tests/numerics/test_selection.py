@@ -14,7 +14,7 @@ from app.numerics.plate import Measurement, Plate
 from app.numerics.selection import _simplest_by_nodes, _within_se, selection_table
 from app.numerics.simulate import Bump, SimulatedDevice, simulate_plate
 
-from .conftest import node_data, points_on_plate
+from .conftest import Fisheye, node_data, points_on_plate
 
 
 def _heldout(table: dict, label: str) -> float:
@@ -331,27 +331,11 @@ def test_the_nodes_where_candidates_disagree_most_are_left_out() -> None:
 
 
 def _fisheye_plate(repetitions: int, seed: int = 4):
-    """An equidistant fisheye (r_d = f·atan(r/f), 120° across the diagonal) on a
-    17 × 25 camera plate: Brown–Conrady fits its tangent-like forward map (pixels → mm)
-    far better than its arctangent-like inverse."""
+    """A 120° equidistant fisheye on a 17 × 25 camera plate."""
     from app.numerics.simulate import camera_plate
 
     plate = camera_plate(17, 25)
-    _, x1, _, y1 = plate.extent
-    f = np.hypot(x1, y1) / np.tan(np.radians(60.0))
-    centre = np.array([0.4, -0.3])
-
-    class Fisheye:
-        scale = 250.0
-
-        @staticmethod
-        def distort(xy: np.ndarray) -> np.ndarray:
-            q = np.asarray(xy, dtype=float) - centre
-            r = np.hypot(q[..., 0], q[..., 1])[..., None]
-            shrink = np.where(r > 0, f * np.arctan(r / f) / np.maximum(r, 1e-300), 1.0)
-            return (centre + q * shrink) * 250.0 + np.array([2000.0, 1500.0])
-
-    device = Fisheye()
+    device = Fisheye(plate, 120.0)
     sim = simulate_plate(plate, device, repetitions=repetitions, noise_um=1.0, seed=seed)
     return plate, device, sim
 

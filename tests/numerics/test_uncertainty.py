@@ -19,7 +19,7 @@ from app.numerics.serialize import dump_model, load_model
 from app.numerics.simulate import SimulatedDevice, SimulatedPlate, camera_plate, simulate_plate
 from app.numerics.uncertainty import ALPHA, difference_noise, threshold
 
-from .conftest import points_on_plate
+from .conftest import Fisheye, points_on_plate
 
 CASES = [
     ("scanner", Plate(13, 20, 10.0, 10.0), 5, {"method": "poly", "degree": 5}),
@@ -265,7 +265,14 @@ def _one_a_round(data: NodeData, params: FitParams, max_count: int) -> list[tupl
     found: list[tuple[int, int]] = []
     cv = cross_validate(data, params)
     while len(found) < max_count:
-        rnd = unc._scores(cv.forward, cv.rows, cv.cols, cv.shape, unc._leverage(data, params))
+        rnd = unc._scores(
+            cv.forward,
+            cv.rows,
+            cv.cols,
+            cv.shape,
+            unc._leverage(data, params),
+            unc._equaliser(data),
+        )
         t = rnd.t
         if t.size < 4 or t.max() <= threshold(t.size):
             break
@@ -665,3 +672,63 @@ def test_the_noise_a_map_through_every_node_carries_between_the_nodes() -> None:
             shares[name].append(float(np.mean(out**2)))
     for name, expected in unc.BETWEEN_NOISE_SHARE.items():
         assert abs(np.mean(shares[name]) - expected) < 0.03, (name, np.mean(shares[name]))
+
+
+def _fisheye_fit(reps: int, seed: int, outliers: int = 0):
+    plate = camera_plate(17, 25)
+    sim = simulate_plate(
+        plate,
+        Fisheye(plate, 120.0),
+        repetitions=reps,
+        seed=seed,
+        outliers=outliers,
+        outlier_um=40.0,
+    )
+    params = FitParams(method="radial", radial_terms=4, tangential=False)
+    return sim, fit(sim.measurement, params).report["outliers"]
+
+
+def test_a_fisheyes_compressed_rim_raises_no_false_alarm(monkeypatch) -> None:
+    """The same pixel noise is up to 4× more µm at a 120° fisheye's rim: standardised at
+    the plate's mean scale, clean plates list no node; with one scale for the whole
+    plate in µm, most of the same plates listed some."""
+    plates = [(reps, 100 + seed) for reps in (1, 5) for seed in range(4)]
+    assert all(not _fisheye_fit(reps, seed)[1] for reps, seed in plates)
+    monkeypatch.setattr(unc, "_equaliser", lambda data: None)
+    assert sum(bool(_fisheye_fit(reps, seed)[1]) for reps, seed in plates) >= 5
+
+
+def test_misplaced_crosses_on_a_fisheye_are_found() -> None:
+    for seed in (1, 2):
+        sim, listed = _fisheye_fit(5, seed, outliers=3)
+        assert sorted((o["row"], o["col"]) for o in listed) == sorted(
+            map(tuple, sim.outlier_nodes.tolist())
+        )
+
+
+def test_the_equaliser_is_the_local_slope_over_the_mean() -> None:
+    """None where the scale is uniform (an affine device); on a fisheye, A·∂u/∂x against
+    the fisheye's own slope: larger than 1 at the centre, smaller at the compressed rim."""
+    plate = Plate(9, 11, 15.0, 15.0)
+    table = simulate_plate(plate, SimulatedDevice.measuring_table(plate), seed=1).measurement
+    assert unc._equaliser(NodeData.of_measurement(table)) is None
+    plate = camera_plate(17, 25)
+    device = Fisheye(plate, 120.0)
+    data = NodeData.of_measurement(simulate_plate(plate, device, noise_um=0.0).measurement)
+    m = unc._equaliser(data)
+    assert m is not None
+    det = np.linalg.det(m)
+    assert det[8, 12] > 1.2 and det[0, 0] < 0.6 and det[-1, -1] < 0.6
+    # against the map's own slope at every node (the lattice's central differences
+    # differ from it by the curvature over a step)
+    ideal = data.lattice.nodes()
+    h = 1e-6
+    exact = np.stack(
+        [
+            (device.distort(ideal + h * e) - device.distort(ideal - h * e)) / (2 * h)
+            for e in np.eye(2)
+        ],
+        axis=-1,
+    )
+    expected = np.einsum("ij,rcjk->rcik", np.linalg.inv(exact.mean(axis=(0, 1))), exact)
+    np.testing.assert_allclose(m[1:-1, 1:-1], expected[1:-1, 1:-1], rtol=0, atol=0.03)
