@@ -692,9 +692,10 @@ class Outlier:
 @dataclass(frozen=True)
 class _Round:
     """One round of the test: each tested node's t, and what standardised it — the trend
-    of the held-out residuals over the plate (µm, at every node, measured or not, and
-    the smoothing λ per coordinate; None: too few nodes for a trend), and the centre
-    and scale per coordinate."""
+    of the held-out residuals over the plate (µm at the plate's mean scale, see
+    :func:`_equaliser`; at every node, measured or not, and the smoothing λ per
+    coordinate; None: too few nodes for a trend), and the centre and scale per
+    coordinate."""
 
     t: FloatArray  # (n,), 0 where a node could not be predicted
     #: (n,) the same, against the trend of the other nodes: which of a cluster of
@@ -756,10 +757,10 @@ def _equaliser(data: NodeData) -> FloatArray | None:
     (A = the mean ∂u/∂x's inverse).
 
     The readings' noise is the device's, the same in device units everywhere, so in
-    plate units it follows the local scale: a wide-angle lens or a fisheye compresses
-    its rim, where the same noise is up to 4× more µm on the plate, and one robust scale
-    for the whole plate took the rim's noise for misplaced crosses (3 % of clean
-    wide-angle plates read five times, against the designed 1 %). ∂u/∂x from the node
+    plate units it follows the local scale: a fisheye compresses its rim, where the
+    same noise is up to 4× more µm on the plate (120°), and one robust scale for the
+    whole plate took the rim's noise for misplaced crosses (26 of 48 clean 120° fisheye
+    plates raised an alarm, 3 of 48 at the mean scale). ∂u/∂x from the node
     means' central differences along the lattice (one-sided at the edges; the mean
     slope where a neighbour is missing): no fit, and its noise is the readings' over two
     plate steps."""
@@ -850,7 +851,8 @@ def _scores(
     apart = e
     if ok.sum() >= 4:
         # Smoothed in mm, as the model-error estimate smooths the same residuals
-        # (:func:`_systematic`; one smoothing for both within a fit).
+        # (:func:`_systematic`; one smoothing for both within a fit where the scale is
+        # uniform and nothing was equalised).
         mm, lambdas = _smoothed(shape, rows[ok], cols[ok], (e / UM_PER_MM)[ok])
         trend = mm * UM_PER_MM
         # y − z = (1 − A)(y − z₋ᵢ), A the smoother's weight on the node's own value:
