@@ -19,7 +19,9 @@ here, independently of that code, so that tuning to the simulator shows:
   the exact inverse);
 - **astronomical detectors** in the manner of FITS SIP: a skewed linear map to 15 µm pixels
   plus a random polynomial distortion of total order 2–4, a few pixels at the corners,
-  on 11 × 21 and 21 × 41 plates over 120 × 60 mm.
+  on 11 × 21 and 21 × 41 plates over 120 × 60 mm;
+- **worn plates**: six of the cases again with 8 % of the nodes missing at random, the
+  +x +y corner missing and 2 % of the single readings lost.
 
 Plates 9 × 9 and 17 × 17 (scanner-like, 160 mm) and 5 × 7 to 17 × 25 (the 36 × 24 mm
 frame), read once and five times, 1 µm noise; peers and error measure as in
@@ -32,6 +34,7 @@ scikit-image's polynomial of the best order by true error). Ratio = auto / best 
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import math
 import platform
@@ -204,7 +207,19 @@ def cases() -> list[am.Case]:
         plate = Plate(rows, cols, 120.0 / (cols - 1), 60.0 / (rows - 1))
         dev = sip_detector(plate, rows)
         out += [am.Case(f"sip {rows}x{cols}", plate, dev, ell, rows + ell) for ell in (1, 5)]  # type: ignore[arg-type]
-    return out
+    return out + worn_plates(out)
+
+
+#: Cases repeated on a worn plate (``Case.holes``): 8 % of the nodes missing at random,
+#: a missing corner, 2 % of the single readings lost.
+WORN = ("grf L=0.3 9x9", "grf L=0.3 17x17", "division 10% 9x13", "moustache 17x25",
+        "fisheye 120° 9x13", "sip 11x21")  # fmt: skip
+
+
+def worn_plates(cases: list[am.Case]) -> list[am.Case]:
+    return [
+        dataclasses.replace(c, name=f"{c.name} worn", holes=True) for c in cases if c.name in WORN
+    ]
 
 
 def main() -> None:

@@ -108,6 +108,9 @@ class Case:
     device: SimulatedDevice
     repetitions: int
     seed: int
+    #: Missing nodes as on a worn plate: 8 % at random, the +x +y corner, 2 % of the
+    #: single readings lost.
+    holes: bool = False
 
     @property
     def floor_um(self) -> float:
@@ -366,8 +369,14 @@ def _label(p: FitParams) -> str:
 
 def run_case(case: Case, skipped: dict[str, str]) -> CaseResult:
     t0 = time.perf_counter()
+    holes = {"missing_fraction": 0.08, "missing_corner": True, "dropout_fraction": 0.02}
     sim = simulate_plate(
-        case.plate, case.device, repetitions=case.repetitions, noise_um=NOISE_UM, seed=case.seed
+        case.plate,
+        case.device,
+        repetitions=case.repetitions,
+        noise_um=NOISE_UM,
+        seed=case.seed,
+        **(holes if case.holes else {}),
     )
     x0, x1, y0, y1 = case.plate.extent
     rng = np.random.default_rng(1000 + case.seed)
