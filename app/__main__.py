@@ -47,8 +47,16 @@ def cmd_serve(settings: Settings, args: argparse.Namespace) -> int:
         proxy_headers=True,
         http="httptools",
         loop="uvloop",
+        # Longer than a proxy keeps an idle connection to us (docker/nginx.conf: 60 s):
+        # the proxy closes first. With uvicorn's 5 s the proxy reused connections we
+        # were closing, and a POST it may not retry came back as a 502.
+        timeout_keep_alive=KEEP_ALIVE_S,
     )
     return 0
+
+
+#: Seconds an idle client connection is kept open (see :func:`cmd_serve`).
+KEEP_ALIVE_S = 75
 
 
 def cmd_keys(settings: Settings, args: argparse.Namespace) -> int:

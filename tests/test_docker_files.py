@@ -45,3 +45,16 @@ def test_dockerfile_runs_as_non_root_with_a_healthcheck() -> None:
     assert re.search(r"^USER calib$", text, re.M)
     assert "HEALTHCHECK" in text and "/readyz" in text
     assert '"-m", "app", "serve", "--host", "0.0.0.0"' in text
+
+
+def test_the_balancer_closes_idle_upstream_connections_before_the_replicas() -> None:
+    """A request the balancer sends on a connection the replica is closing fails, and a
+    POST is not retried: nginx must drop idle upstream connections first."""
+    from app.__main__ import KEEP_ALIVE_S
+
+    conf = (DOCKER / "nginx.conf").read_text()
+    upstream = re.search(r"upstream calib_api \{(.*?)\}", conf, re.S)
+    assert upstream, "no upstream block"
+    found = re.search(r"keepalive_timeout (\d+)s;", upstream.group(1))
+    assert found, "the upstream block sets no keepalive_timeout (nginx's default is 60 s)"
+    assert int(found.group(1)) < KEEP_ALIVE_S
