@@ -22,6 +22,7 @@ residuals also carry its cells' error between the nodes, which its hole filling 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import Any
@@ -124,17 +125,33 @@ def cross_validate(data: NodeData, params: FitParams) -> CrossValidation:
 
     Raises the :class:`CalibrationError` of a fold's fit when a fold cannot be fitted.
     """
+    U = data.flat()[0]
     if params.method == "poly":
-        cv = _poly(data, params)
+        closed = _poly
     elif params.method == "radial":
-        cv = _radial(data, params)
-    elif params.method == "combined" and params.residual_interpolant == "tps":
-        cv = _thin_plate(data, params)
+        closed = _radial
+    elif (
+        params.method == "combined"
+        and params.residual_interpolant == "tps"
+        and U.shape[0] > THIN_PLATE_REFIT_NODES
+    ):
+        closed = _thin_plate
     else:
         return _refit(data, params)
-    if params.inverse == "exact":
-        return cv.with_inverse(exact_inverse_held_out(fit_model(data, params), data, cv.forward))
-    return cv
+    forward, fitted_inverse, how = closed(data, params)
+    # The fitted inverse's closed form only where it is the one used.
+    inverse = (
+        exact_inverse_held_out(fit_model(data, params), data, forward)
+        if params.inverse == "exact"
+        else fitted_inverse()
+    )
+    _, _, _, rows, cols = data.flat()
+    return CrossValidation(forward, inverse, rows, cols, how, data.shape)
+
+
+#: A closed-form (or linearised) cross-validation: the forward held-out residuals (µm),
+#: the fitted inverse's (device units) when asked for, and how they were made.
+ClosedForm = tuple[FloatArray, Callable[[], FloatArray], str]
 
 
 #: Central-difference step of the forward map's Jacobian, as a share of the plate's
@@ -180,21 +197,23 @@ def exact_inverse_held_out(
 THIN_PLATE_REFIT_NODES = 300
 
 
-def _thin_plate(data: NodeData, params: FitParams) -> CrossValidation:
-    """Held-out residuals of a base plus thin-plate map: refitted per fold on small
-    plates; on larger ones, the base fitted once and each fold's residuals the spline's
-    through the other folds, in closed form (:func:`.models.thinplate.held_out`: one
-    inverse of its system instead of a dense solve a fold)."""
-    U, X, _, rows, cols = data.flat()
-    if U.shape[0] <= THIN_PLATE_REFIT_NODES:
-        return _refit(data, params)
+def _thin_plate(data: NodeData, params: FitParams) -> ClosedForm:
+    """Held-out residuals of a base plus thin-plate map on a plate of more than
+    :data:`THIN_PLATE_REFIT_NODES` nodes (below, each fold is refitted): the base fitted
+    once and each fold's residuals the spline's through the other folds, in closed form
+    (:func:`.models.thinplate.held_out`: one inverse of its system instead of a dense
+    solve a fold)."""
+    U, X, _, _, _ = data.flat()
     model = fit_model(data, params)
     assert isinstance(model, CombinedModel)
     folds = fold_ids(U.shape[0])
     b = model.forward_base(U)  # the forward map's sites: the base images
     fwd = thinplate.held_out(data.lattice, b, X - b, folds)
-    inv = thinplate.held_out(data.lattice, X, U - model.inverse_base(X), folds)
-    return CrossValidation(fwd * UM_PER_MM, inv, rows, cols, "closed form", data.shape)
+
+    def inverse() -> FloatArray:
+        return thinplate.held_out(data.lattice, X, U - model.inverse_base(X), folds)
+
+    return fwd * UM_PER_MM, inverse, "closed form"
 
 
 def projection_residuals(Q: FloatArray, values: FloatArray) -> FloatArray:
@@ -273,40 +292,40 @@ def _orthonormal(design: FloatArray) -> FloatArray:
     return q
 
 
-def _poly(data: NodeData, params: FitParams) -> CrossValidation:
-    model = fit_model(data, params)
-    U, X, w, rows, cols = data.flat()
+def _poly(data: NodeData, params: FitParams) -> ClosedForm:
+    model = fit_model(data, params)  # refused here, with the fit's own message
+    U, X, w, _, _ = data.flat()
     sw = np.sqrt(w)
     folds = fold_ids(U.shape[0])
     # Forward: the least-squares residuals themselves, by projection (the same to
     # rounding as the model's, and bit for bit the misplaced-cross test's first round).
-    # Inverse: the model's own, which may be the forward's exact inverse.
     Q = weighted_basis(U, w, params.degree)
-    out = [held_out_residuals(Q, projection_residuals(Q, X * sw[:, None]), folds) / sw[:, None]]
-    Q = weighted_basis(X, w, params.degree)
-    res = (U - model.inverse(X).points) * sw[:, None]
-    out.append(held_out_residuals(Q, res, folds) / sw[:, None])
-    return CrossValidation(out[0] * UM_PER_MM, out[1], rows, cols, "closed form", data.shape)
+    fwd = held_out_residuals(Q, projection_residuals(Q, X * sw[:, None]), folds) / sw[:, None]
+
+    def inverse() -> FloatArray:  # the model's fitted inverse
+        res = (U - model.inverse(X).points) * sw[:, None]
+        return held_out_residuals(weighted_basis(X, w, params.degree), res, folds) / sw[:, None]
+
+    return fwd * UM_PER_MM, inverse, "closed form"
 
 
-def _radial(data: NodeData, params: FitParams) -> CrossValidation:
-    U, X, w, rows, cols = data.flat()
+def _radial(data: NodeData, params: FitParams) -> ClosedForm:
+    U, X, w, _, _ = data.flat()
     n = U.shape[0]
-    folds = fold_ids(n)
-    out = []
-    for inputs, outputs, what in ((U, X, "radial forward"), (X, U, "radial inverse")):
+    folds = np.tile(fold_ids(n), 2)  # rows: every node's x, then its y; a fold holds both
+
+    def held(inputs: FloatArray, outputs: FloatArray, what: str) -> FloatArray:
         # the same fit as fit_model's (memoised)
         fit = fit_radial_map(inputs, outputs, w, params.radial_terms, params.tangential, what=what)
-        # Rows: the x residuals of every node, then the y residuals; a node's fold
-        # holds both of its rows.
-        held = (
-            held_out_residuals(
-                _orthonormal(fit.jacobian), fit.weighted_residuals[:, None], np.tile(folds, 2)
-            )[:, 0]
-            / fit.sqrt_weights
-        )
-        out.append(np.stack([held[:n], held[n:]], axis=1) * fit.output_scale)
-    return CrossValidation(out[0] * UM_PER_MM, out[1], rows, cols, "linearised", data.shape)
+        r = held_out_residuals(_orthonormal(fit.jacobian), fit.weighted_residuals[:, None], folds)
+        r = r[:, 0] / fit.sqrt_weights
+        return np.stack([r[:n], r[n:]], axis=1) * fit.output_scale
+
+    return (
+        held(U, X, "radial forward") * UM_PER_MM,
+        lambda: held(X, U, "radial inverse"),
+        ("linearised"),
+    )
 
 
 def _refit(data: NodeData, params: FitParams) -> CrossValidation:
