@@ -174,11 +174,11 @@ def _fit(
     # first fitted with them.
     model, fit_time = fit_model_timed(data, params)
     if isinstance(cv, CrossValidation):
-        noise, source = reading_noise(measurement, data, _own_residuals(model, data))
+        noise = reading_noise(measurement, data, _own_residuals(model, data))
         held = None
         if params.method == "combined" and not interpolates_every_node(model):
-            held = held_out_reading_error2(measurement, data, params, noise)
-        model = model.with_uncertainty(uncertainty_of(model, data, params, cv, noise, source, held))
+            held = held_out_reading_error2(measurement, data, params, noise.variance)
+        model = model.with_uncertainty(uncertainty_of(model, data, params, cv, noise, held))
 
     report: dict[str, Any] = {
         "plate": measurement.plate.to_dict(),

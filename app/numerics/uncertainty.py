@@ -68,10 +68,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.fft import dctn
+from scipy.optimize import brentq
+from scipy.stats import chi2
 
 from . import dense, kernel_calls
 from .bases import n_terms, vander2d
@@ -197,10 +201,61 @@ class Uncertainty:
 # --------------------------------------------------------------------------- noise
 
 
+@dataclass(frozen=True)
+class NoiseEstimate:
+    """(2,) variance of the node means in device units per coordinate, its degrees of
+    freedom (what its own sampling error is judged by), where it came from, and the
+    single-reading estimates it pools (none where the plate was read repeatedly)."""
+
+    variance: FloatArray
+    dof: FloatArray
+    source: str
+    parts: tuple[tuple[FloatArray, FloatArray, str], ...] = ()
+
+    def with_part(self, variance: FloatArray, dof: FloatArray, source: str) -> NoiseEstimate:
+        """The estimate with one more single-reading estimate pooled in."""
+        return pooled_noise((*self.parts, (variance, dof, source)))
+
+
+#: Single-reading estimates of the noise are pooled unless one exceeds the smallest by
+#: more than this many standard errors of their log ratio.
+NOISE_POOL_Z = 2.0
+
+
+def pooled_noise(parts: tuple[tuple[FloatArray, FloatArray, str], ...]) -> NoiseEstimate:
+    """Per coordinate, the smallest of the estimates ``parts`` (variance, dof, source)
+    pooled, weighted by their degrees of freedom, with every other one that does not
+    exceed it significantly (log ratio ≤ :data:`NOISE_POOL_Z` · √(2/ν₁ + 2/ν₂)).
+
+    A systematic residue (a distortion the differences or the model cannot follow)
+    inflates an estimate and never deflates it, so the smallest is the most faithful —
+    but the smallest of several noisy estimates is biased low (the least of four read a
+    plate's noise 10–20 % low), and every missing share of the noise came back as a
+    model error: 0.4 µm on an exact polynomial read once. Estimates that agree within
+    their sampling errors are averaged instead. The pooled degrees of freedom are the
+    largest single estimate's (they share their readings)."""
+    variance, dof = np.zeros(2), np.zeros(2)
+    used: list[str] = []
+    for c in range(2):
+        v = np.array([p[0][c] for p in parts])
+        n = np.maximum(np.array([p[1][c] for p in parts]), 1.0)
+        good = np.isfinite(v) & (v > 0)
+        if not good.any():
+            variance[c], dof[c] = float(np.nanmax(np.append(v, 0.0))), 1.0
+            continue
+        s = int(np.argmin(np.where(good, v, np.inf)))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            keep = good & (np.log(v / v[s]) <= NOISE_POOL_Z * np.sqrt(2.0 / n + 2.0 / n[s]))
+        variance[c] = float(np.sum(n[keep] * v[keep]) / np.sum(n[keep]))
+        dof[c] = float(n[keep].max())
+        used += [parts[j][2] for j in np.flatnonzero(keep)]
+    return NoiseEstimate(variance, dof, " and ".join(dict.fromkeys(used)), tuple(parts))
+
+
 def reading_noise(
     measurement: Measurement, data: NodeData, own_residuals: FloatArray | None = None
-) -> tuple[FloatArray, str]:
-    """(2,) variance of the node means in device units per coordinate, and its source.
+) -> NoiseEstimate:
+    """The node means' noise in device units (see :class:`NoiseEstimate`).
 
     ``own_residuals`` (rows, cols, 2): the calibration's inverse residuals (device
     units, NaN where missing), a second single-reading estimate when the model does
@@ -210,13 +265,12 @@ def reading_noise(
     repeated = data.valid & (counts >= 2)
     if measurement.repetitions >= 2 and repeated.sum() >= 3:
         var = measurement.variance[repeated] / counts[repeated][:, None]
-        return np.nanmean(var, axis=0), "repetitions"
-    estimates = [difference_noise(_low_degree_residuals(data), per_axis=True)]
+        dof = float(np.sum(counts[repeated] - 1))
+        return NoiseEstimate(np.nanmean(var, axis=0), np.full(2, dof), "repetitions")
+    parts = list(difference_noise(_low_degree_residuals(data)))
     if own_residuals is not None and np.nanmax(np.abs(own_residuals)) > 0:
-        estimates.append(difference_noise(own_residuals, per_axis=False))
-    # Systematic residue between nodes (a distortion no model follows) inflates a
-    # difference estimate and never deflates it: the smallest is the most faithful.
-    return np.min(np.stack(estimates), axis=0), "second differences"
+        parts += difference_noise(own_residuals)
+    return pooled_noise(tuple((v, n, "second differences") for v, n in parts))
 
 
 def _low_degree_residuals(data: NodeData) -> FloatArray:
@@ -235,28 +289,45 @@ def _low_degree_residuals(data: NodeData) -> FloatArray:
     return res
 
 
-def difference_noise(res: FloatArray, per_axis: bool) -> FloatArray:
-    """(2,) noise variance from second differences of a (rows, cols, 2) residual grid.
+#: Var of the mean of m squared second differences along a line, over 2σ⁴/m: adjacent
+#: ones correlate −2/3, the next 1/6, and Cov(x², y²) = 2ρ²σ⁴.
+DIFFERENCE_OVERLAP = 1.0 + 2.0 * ((2.0 / 3.0) ** 2 + (1.0 / 6.0) ** 2)
+#: Squared second differences beyond this many robust variances are left out of the
+#: mean (a misplaced cross, a kink); TRIMMED_SHARE is what the cut leaves of χ²(1)'s
+#: mean, E[z²; |z| < 3] = 1 − 6φ(3)/(2Φ(3) − 1).
+TRIM = 9.0
+TRIMMED_SHARE = 0.973337
 
-    (r₋ − 2r + r₊)/√6 has the noise's variance and almost none of a smooth residue;
-    robustly (the median of χ²(1) is 0.4549 σ²); ``per_axis``: along each axis
-    separately, the smaller of the two (a residue that varies along one axis only
-    leaves the other clean), else both axes pooled.
+
+def difference_noise(res: FloatArray) -> list[tuple[FloatArray, FloatArray]]:
+    """Noise variance (2,) and its degrees of freedom (2,) from second differences of a
+    (rows, cols, 2) residual grid, along each axis with at least three of them.
+
+    (r₋ − 2r + r₊)/√6 has the noise's variance and almost none of a smooth residue (a
+    residue that varies along one axis only leaves the other clean: the pooling keeps
+    the smaller where they differ). The mean of their squares without those beyond
+    :data:`TRIM` robust variances (the median of χ²(1) is 0.4549 σ²), over
+    :data:`TRIMMED_SHARE`: nearly the efficiency of the plain mean (the median alone has
+    37 %), robust to a misplaced cross.
     """
-    pseudo: list[FloatArray] = []
+    parts: list[tuple[FloatArray, FloatArray]] = []
     for axis in (0, 1):
         a = np.moveaxis(res, axis, 0)
         if a.shape[0] < 3:
             continue
         d2 = ((a[:-2] - 2 * a[1:-1] + a[2:]) / math.sqrt(6.0)).reshape(-1, 2)
-        d2 = d2[np.isfinite(d2).all(axis=1)]
-        if d2.shape[0] >= 3:
-            pseudo.append(d2)
-    if not pseudo:
-        return np.asarray(np.nanmean(res.reshape(-1, 2) ** 2, axis=0))
-    if not per_axis:
-        pseudo = [np.concatenate(pseudo)]
-    return np.asarray(np.min([np.median(p**2, axis=0) / 0.45494 for p in pseudo], axis=0))
+        sq = d2[np.isfinite(d2).all(axis=1)] ** 2
+        if sq.shape[0] < 3:
+            continue
+        robust = np.median(sq, axis=0) / 0.45494
+        kept = sq <= TRIM * robust
+        var = np.sum(np.where(kept, sq, 0.0), axis=0) / np.maximum(kept.sum(axis=0), 1)
+        parts.append((var / TRIMMED_SHARE, kept.sum(axis=0) / DIFFERENCE_OVERLAP))
+    if not parts:
+        flat = res.reshape(-1, 2)
+        count = np.isfinite(flat).all(axis=1).sum()
+        parts.append((np.nanmean(flat**2, axis=0), np.full(2, max(float(count), 1.0))))
+    return parts
 
 
 # --------------------------------------------------------------------------- leverage
@@ -288,24 +359,22 @@ def _mean_leverage(fit_res: FloatArray, cv_res: FloatArray) -> FloatArray:
 
 
 def _residual_noise(
-    residuals: FloatArray, leverage: FloatArray, noise_u: FloatArray, source: str
-) -> tuple[FloatArray, str]:
-    """The smaller of ``noise_u`` and the residuals' mean square over their degrees of
-    freedom, Σ e² / Σ (1 − h), per coordinate, with its source.
+    residuals: FloatArray, leverage: FloatArray, noise: NoiseEstimate
+) -> NoiseEstimate:
+    """``noise`` with the residuals' mean square over their degrees of freedom,
+    Σ e² / Σ (1 − h), per coordinate, pooled in.
 
     A plate read once, fitted by a model of few parameters (poly, radial): the residuals
     of the fit itself are the fullest estimate of the noise where the model fits (2n − p
     degrees of freedom, against the few, overlapping second differences of a 5 × 7
     plate, which read a lens plate's noise up to 2× high); a misfit inflates them, never
-    deflates them, so the smaller of the two is kept."""
+    deflates them (see :func:`pooled_noise`)."""
     ok = np.isfinite(residuals).all(axis=1)
     dof = np.sum(1.0 - leverage[ok], axis=0)
     if ok.sum() < 3 or not np.all(dof >= 1.0):
-        return noise_u, source
+        return noise
     own = np.sum(residuals[ok] ** 2, axis=0) / dof
-    if np.all(own >= noise_u):
-        return noise_u, source
-    return np.minimum(noise_u, own), "the fit's residuals"
+    return noise.with_part(own, dof, "the fit's residuals")
 
 
 def _spline_leverages(
@@ -447,8 +516,7 @@ def uncertainty_of(
     data: NodeData,
     params: FitParams,
     cv: CrossValidation,
-    noise_u: FloatArray,
-    noise_source: str,
+    reading: NoiseEstimate,
     held_readings: tuple[FloatArray, FloatArray] | None = None,
 ) -> Uncertainty:
     """The uncertainty maps of a fitted calibration (see the module docstring).
@@ -460,8 +528,9 @@ def uncertainty_of(
     fit_fwd = X - model.forward(U).points
     fit_inv = U - model.inverse(X).points
     h_fwd, h_inv = _leverages(model, data, params, (fit_fwd, fit_inv), cv)
-    if noise_source == "second differences" and params.method in ("poly", "radial"):
-        noise_u, noise_source = _residual_noise(fit_inv, h_inv, noise_u, noise_source)
+    if reading.parts and params.method in ("poly", "radial"):
+        reading = _residual_noise(fit_inv, h_inv, reading)
+    noise_u = reading.variance
     # Device-unit noise in plate mm at each node: through the calibration's own slope
     # there; (n, 2) per node and coordinate, as the inverse's (uniform) is made too.
     noise_x = node_noise_mm(model, data, noise_u)
@@ -483,23 +552,26 @@ def uncertainty_of(
             ("inverse", noise_dev, h_inv, cv.inverse),
         )
     ):
-        ok = np.isfinite(cv_res).all(axis=1)
-        sq = cv_res[ok] ** 2
-        mse = sq.mean(axis=0) if ok.sum() > 1 else np.zeros(2)
-        # The plate-wide excess over noise counts only beyond its own standard error:
-        # below that it is the estimate's sampling noise, not a model error.
-        se = sq.std(axis=0, ddof=1) / np.sqrt(max(int(ok.sum()), 1)) if ok.sum() > 1 else 0.0
-        expected = (noise * (1.0 + h))[ok].mean(axis=0) if ok.any() else np.zeros(2)
-        excess = np.maximum(0.0, mse - expected - se)
         # Either view of the model error can miss what the other sees: a coherent local
         # misfit below the plate-wide significance, or an error that varies faster
         # than the plate step (the smoothing cannot keep it; the plate-wide excess does).
         # A held-out residual's noise: the reading's and the prediction's, σ²(1 + h).
         held_var = noise * (1.0 + h)
+        excess = _plate_excess(cv_res, held_var, reading.dof)
         bias2 = np.maximum(_systematic(cv_res, data, rows, cols, held_var), excess[None, :])
         seen = nested[k]
         if seen is not None:
             bias2 = np.maximum(bias2, seen[None, :])
+        # The local and spectral views test what the noise and the plate-wide views
+        # leave unexplained (the largest of several noisy views of one model error is
+        # biased high); each local view may add a tenth of the noise term in false
+        # detections where the model is exact.
+        known = held_var + bias2
+        budget = LOCAL_BUDGET * float(h.mean())
+        for radius in (0, 1):
+            local = _local_excess(cv_res, data.shape, rows, cols, held_var, known, radius, budget)
+            bias2 = np.maximum(bias2, local)
+        bias2 = np.maximum(bias2, _spectral_excess(cv_res, data.shape, rows, cols, known))
         between = _between_nodes(model, name)
         if between is not None:
             # A residual map through every node: held-out nodes judge it across a gap
@@ -527,7 +599,7 @@ def uncertainty_of(
             "mean_leverage": h.mean(axis=0).tolist(),
             "largest": maps[-1].largest * scale,
         }
-    info["noise_source"] = noise_source
+    info["noise_source"] = reading.source
     return Uncertainty(maps[0], maps[1], info)
 
 
@@ -642,6 +714,160 @@ def _systematic(
     smoother = grid_smoother(*data.shape)
     kept = np.stack([smoother.variance_factor(lam)[rows, cols] for lam in lambdas], axis=1)
     return np.asarray(np.maximum(0.0, z[rows, cols] ** 2 - kept * noise_var))
+
+
+#: The plate-wide excess of the held-out residuals over their noise counts as a model
+#: error beyond this many of its standard errors.
+PLATE_EXCESS_Z = 1.0
+
+
+def _plate_excess(cv_res: FloatArray, noise_var: FloatArray, noise_dof: FloatArray) -> FloatArray:
+    """(2,) the plate-wide mean square of the held-out residuals less their noise
+    ``noise_var`` (n, 2), counted only beyond :data:`PLATE_EXCESS_Z` of its standard
+    error — the mean square's and the noise estimate's (``noise_dof`` degrees of
+    freedom) together: below that it is the estimates' sampling noise, not a model
+    error."""
+    ok = np.isfinite(cv_res).all(axis=1)
+    if ok.sum() < 2:
+        return np.zeros(2)
+    sq = cv_res[ok] ** 2
+    expected = noise_var[ok].mean(axis=0)
+    se = np.sqrt(sq.var(axis=0, ddof=1) / ok.sum() + 2.0 * expected**2 / noise_dof)
+    return np.asarray(np.maximum(0.0, sq.mean(axis=0) - expected - PLATE_EXCESS_Z * se))
+
+
+#: Each local view of the model error may add at most this share of the mean noise term
+#: σ²h̄ where the model is exact (its false detections' expected contribution), which
+#: sets its significance level.
+LOCAL_BUDGET = 0.1
+#: The least significant a local view may be.
+LOCAL_MAX_ALPHA = 0.05
+
+
+@lru_cache(maxsize=256)
+def local_limit(m: int, budget: float) -> float:
+    """The χ²(m) quantile q above which m squared held-out residuals (over their noise)
+    count as a model error, such that on an exact model the expected contribution of
+    false detections, E[χ²/m − 1; χ² > q] = P(χ²_{m+2} > q) − P(χ²_m > q) (in units of
+    the noise variance), is ``budget``, and P(χ²_m > q) at most
+    :data:`LOCAL_MAX_ALPHA`."""
+    if budget <= 0.0:
+        return math.inf
+    floor = float(chi2.isf(LOCAL_MAX_ALPHA, m))
+
+    def spurious(q: float) -> float:
+        return float(chi2.sf(q, m + 2) - chi2.sf(q, m)) - budget
+
+    if spurious(floor) <= 0.0:
+        return floor
+    hi = floor
+    while spurious(hi) > 0.0:
+        hi *= 2.0
+    return float(brentq(spurious, floor, hi, xtol=1e-6))
+
+
+def _local_excess(
+    cv_res: FloatArray,
+    shape: tuple[int, int],
+    rows: IntArray,
+    cols: IntArray,
+    noise_var: FloatArray,
+    known_var: FloatArray,
+    radius: int,
+    budget: float,
+) -> FloatArray:
+    """(n, 2) squared model error at each node from its neighbourhood of
+    (2·radius + 1)² nodes: the mean of the held-out residuals' squares less their noise
+    ``noise_var`` (n, 2), where their sum over what is already accounted for there
+    (``known_var``: the noise and the plate-wide views' model error) exceeds
+    :func:`local_limit` for the m nodes there, else 0.
+
+    A misfit that changes sign from node to node (a lens model's radial ripple against a
+    fisheye) smooths away, and a local one (a lens's cusp at its centre, which even
+    polynomial in r² cannot follow) drowns in the plate-wide mean; the squares of its
+    neighbourhood, or of the node itself, keep it."""
+    ok = np.isfinite(cv_res).all(axis=1)
+    squares = np.zeros((*shape, 2))
+    expected = np.zeros((*shape, 2))
+    count = np.zeros(shape)
+    squares[rows[ok], cols[ok]] = cv_res[ok] ** 2
+    known = np.zeros((*shape, 2))
+    expected[rows[ok], cols[ok]] = noise_var[ok]
+    known[rows[ok], cols[ok]] = known_var[ok]
+    count[rows[ok], cols[ok]] = 1.0
+    m, sq, ex, kn = (_box(a, radius) for a in (count, squares, expected, known))
+    counts = np.rint(m).astype(np.int64)
+    limits = {k: local_limit(k, round(budget, 6)) / k for k in np.unique(counts) if k > 0}
+    limit = np.vectorize(lambda k: limits.get(k, np.inf), otypes=[float])(counts)
+    with np.errstate(invalid="ignore"):
+        seen = sq > limit[..., None] * kn
+    local = np.where(seen, (sq - ex) / np.maximum(m, 1.0)[..., None], 0.0)
+    return np.asarray(local[rows, cols])
+
+
+#: Plate-level false-alarm rate of the spectral view of the model error.
+SPECTRAL_ALPHA = 0.001
+#: Cosines of total order i + j up to this are not tested by the spectral view.
+SPECTRAL_SLOWEST = 3
+
+
+def _spectral_excess(
+    cv_res: FloatArray,
+    shape: tuple[int, int],
+    rows: IntArray,
+    cols: IntArray,
+    known_var: FloatArray,
+) -> FloatArray:
+    """(n, 2) squared model error at each node from the spectrum of the held-out
+    residuals standardised by what is already accounted for (``known_var``: the noise
+    and the plate-wide views' model error): the 2-D cosine coefficients
+    above their Bonferroni threshold (χ²(1) at SPECTRAL_ALPHA / n) and their neighbours
+    up to two indices away: their energy less the noise the k of them carry, over the n
+    nodes, in the residuals' units at each node.
+
+    A periodic error (a lead screw's, a few steps long) is spread over the plate below
+    the noise of every node and every neighbourhood, but gathers into a few
+    coefficients."""
+    ok = np.isfinite(cv_res).all(axis=1)
+    out = np.zeros((rows.size, 2))
+    n = int(ok.sum())
+    if n < 16:
+        return out
+    # The slowest cosines are left to the other views: there the held-out residuals
+    # also carry the prediction's own error, smooth and correlated within a fold.
+    i, j = np.indices(shape)
+    fast = i + j > SPECTRAL_SLOWEST
+    limit = float(chi2.isf(SPECTRAL_ALPHA / max(int(fast.sum()), 1), 1))
+    for c in range(2):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            standardised = cv_res[ok, c] / np.sqrt(known_var[ok, c])
+        z = np.zeros(shape)
+        z[rows[ok], cols[ok]] = np.where(np.isfinite(standardised), standardised, 0.0)
+        coef = dctn(z, norm="ortho")
+        significant = (coef**2 > limit) & fast
+        if not significant.any():
+            continue
+        # A period between two of the lattice's cosines leaks into its neighbours: they
+        # are kept with it (their noise is taken off with the rest).
+        keep = (_box(significant.astype(np.float64), 2) > 0) & fast
+        k = int(keep.sum())
+        # Spread over the plate, as a periodic error is: its phase between the nodes is
+        # not known, and its square at the nodes is near 0 where it crosses.
+        energy = (float(np.sum(coef[keep] ** 2)) - k) / n
+        out[ok, c] = max(energy, 0.0) * known_var[ok, c]
+    return out
+
+
+def _box(a: FloatArray, radius: int) -> FloatArray:
+    """Sums over each node's (2·radius + 1)² neighbourhood of a (rows, cols, ...) grid."""
+    rows, cols = a.shape[:2]
+    width = 2 * radius + 1
+    padded = np.pad(a, [(radius, radius), (radius, radius)] + [(0, 0)] * (a.ndim - 2))
+    out = np.zeros_like(a)
+    for i in range(width):
+        for j in range(width):
+            out += padded[i : i + rows, j : j + cols]
+    return out
 
 
 def _smoothed(

@@ -186,8 +186,12 @@ def test_second_differences_see_noise_not_a_smooth_field() -> None:
     i, j = np.meshgrid(np.arange(30), np.arange(40), indexing="ij")
     smooth = np.stack([1e-3 * i**2 + 0.5 * j, 2e-3 * j**2], axis=-1)
     noisy = smooth + rng.normal(0.0, 0.3, smooth.shape)
-    var = difference_noise(noisy, per_axis=False)
-    np.testing.assert_allclose(np.sqrt(var), [0.3, 0.3], rtol=0.1)
+    parts = difference_noise(noisy)
+    assert len(parts) == 2  # along each axis
+    for var, dof in parts:
+        np.testing.assert_allclose(np.sqrt(var), [0.3, 0.3], rtol=0.1)
+        # m squared differences along lines of a 30 × 40 grid, over their overlap
+        assert dof[0] == pytest.approx({28 * 40, 30 * 38}.pop() / 1.944, rel=0.2)
 
 
 def test_three_misplaced_crosses_are_exactly_the_ones_listed() -> None:
@@ -508,10 +512,12 @@ def test_held_out_readings_judge_a_residual_map_at_full_density() -> None:
     assert unc.held_out_reading_error2(twice, NodeData.of_measurement(twice), params, noise) is None
 
 
-def test_a_plate_read_once_takes_the_noise_from_the_fit_residuals_where_smaller() -> None:
+def test_a_plate_read_once_pools_the_noise_of_the_fit_residuals() -> None:
     """Poly 3 on a 6 × 8 plate read once: Σ e² / Σ (1 − h) of the inverse fit's own
-    residuals (an independent least squares here), where it is below the second
-    differences' estimate, and the source says so."""
+    residuals (an independent least squares here) pooled with the second differences'
+    estimates, and the source says which were used."""
+    from app.numerics.fit import _own_residuals
+
     plate = Plate(6, 8, 10.0, 10.0)
     sim = simulate_plate(plate, repetitions=1, noise_um=1.0, seed=11)
     result = fit(sim.measurement, FitParams(method="poly", degree=3))
@@ -524,11 +530,34 @@ def test_a_plate_read_once_takes_the_noise_from_the_fit_residuals_where_smaller(
     e = U - V @ coef
     h = np.sum(np.linalg.qr(V)[0] ** 2, axis=1)
     own = np.sum(e**2, axis=0) / np.sum(1.0 - h)
-    diff, source = unc.reading_noise(sim.measurement, data, None)
-    assert source == "second differences"
-    expected = np.minimum(own, diff) if np.any(own < diff) else diff
-    np.testing.assert_allclose(np.array(info["inverse"]["noise"]) ** 2, expected, rtol=1e-9)
-    assert info["noise_source"] == ("the fit's residuals" if np.any(own < diff) else source)
+    differences = unc.reading_noise(sim.measurement, data, _own_residuals(result.model, data))
+    assert differences.source == "second differences"
+    expected = unc.pooled_noise(
+        (*differences.parts, (own, np.full(2, np.sum(1.0 - h)), "the fit's residuals"))
+    )
+    np.testing.assert_allclose(
+        np.array(info["inverse"]["noise"]) ** 2, expected.variance, rtol=1e-9
+    )
+    assert info["noise_source"] == expected.source
+    assert "the fit's residuals" in info["noise_source"]
+
+
+def test_noise_estimates_that_agree_are_pooled_and_a_larger_one_is_left_out() -> None:
+    """The smallest estimate and every one within 2 SE of its log ratio, weighted by
+    degrees of freedom; the pooled dof the largest single one's."""
+    a = (np.array([1.0, 1.0]), np.array([100.0, 100.0]), "second differences")
+    # x: 1.2 is within 2·√(2/100 + 2/50) = 0.49 of log 1 (log 1.2 = 0.18): pooled;
+    # y: 2.0 is not (log 2 = 0.69).
+    b = (np.array([1.2, 2.0]), np.array([50.0, 50.0]), "the fit's residuals")
+    got = unc.pooled_noise((a, b))
+    np.testing.assert_allclose(got.variance, [(100 * 1.0 + 50 * 1.2) / 150, 1.0])
+    np.testing.assert_allclose(got.dof, [100.0, 100.0])
+    assert got.source == "second differences and the fit's residuals"
+    # Only the larger one agrees with nothing: the smaller alone, its own source.
+    c = (np.array([3.0, 3.0]), np.array([100.0, 100.0]), "the fit's residuals")
+    alone = unc.pooled_noise((a, c))
+    np.testing.assert_allclose(alone.variance, [1.0, 1.0])
+    assert alone.source == "second differences"
 
 
 def test_the_noise_a_smoothing_keeps_is_not_a_model_error() -> None:
@@ -732,3 +761,121 @@ def test_the_equaliser_is_the_local_slope_over_the_mean() -> None:
     )
     expected = np.einsum("ij,rcjk->rcik", np.linalg.inv(exact.mean(axis=(0, 1))), exact)
     np.testing.assert_allclose(m[1:-1, 1:-1], expected[1:-1, 1:-1], rtol=0, atol=0.03)
+
+
+class _PolynomialDetector:
+    """A detector in 15 µm pixels whose distortion is a polynomial of total order 2–4
+    (as FITS SIP describes them): poly 4 fits it exactly."""
+
+    scale = 66.7
+
+    def __init__(self, plate: Plate) -> None:
+        rng = np.random.default_rng(11)
+        _, self.x1, _, self.y1 = plate.extent
+        self.terms = [(p, q) for p in range(5) for q in range(5) if 2 <= p + q <= 4]
+        self.a = rng.normal(0.0, 1.0, (len(self.terms), 2)) * 2.0 / len(self.terms) ** 0.5
+
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        p = np.asarray(xy, dtype=float)
+        sx, sy = p[..., 0] / self.x1, p[..., 1] / self.y1
+        d = sum((sx**i * sy**j)[..., None] * self.a[k] for k, (i, j) in enumerate(self.terms))
+        return p @ np.array([[66.7, 0.4], [-0.3, 66.5]]).T + np.array([1024.0, 2048.0]) + d
+
+
+def _ratio(model, device, plate: Plate) -> tuple[float, float]:
+    xy = points_on_plate(plate, 20_000, seed=3)
+    res = model.forward(device.distort(xy), uncertainty=True)
+    z = (res.points - xy) / res.uncertainty
+    return float(np.sqrt(np.mean(z**2))), float(np.mean(np.all(np.abs(z) <= 2.5, axis=1)))
+
+
+def test_an_exact_polynomial_read_once_states_no_model_error_from_its_noise(monkeypatch) -> None:
+    """Poly 4 on an 11 × 21 detector plate read once, which it fits exactly: the noise
+    estimates agree and are pooled, so no share of the noise comes back as a model error
+    (with the least of them alone the noise reads 13 % low here and the RMS of error /
+    uncertainty is 0.63; with the medians of the differences before 2026-12-25, 0.51 on
+    such a plate)."""
+    plate = Plate(11, 21, 6.0, 6.0)
+    device = _PolynomialDetector(plate)
+    sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=9)  # type: ignore[arg-type]
+    model = fit(sim.measurement, FitParams(method="poly", degree=4)).model
+    info = model.uncertainty.info
+    assert info["noise_source"] == "second differences and the fit's residuals"
+    np.testing.assert_allclose(info["forward"]["noise"], [1.0, 1.0], rtol=0.12)
+    rms, within = _ratio(model, device, plate)
+    assert 0.8 <= rms <= 1.25 and within >= 0.9
+    # The smallest estimate alone, as before: the noise read low, the rest a model error.
+    monkeypatch.setattr(unc, "NOISE_POOL_Z", 0.0)
+    low = fit(sim.measurement, FitParams(method="poly", degree=4)).model
+    assert min(low.uncertainty.info["forward"]["noise"]) < 0.9
+    assert _ratio(low, device, plate)[0] < 0.7
+
+
+@pytest.mark.parametrize("m", [1, 4, 9])
+@pytest.mark.parametrize("budget", [0.0015, 0.02])
+def test_a_local_view_spends_its_budget_of_false_detections(m: int, budget: float) -> None:
+    """On pure noise, the expected contribution of a local view's false detections,
+    E[χ²/m − 1; χ² > q], is the budget: the closed form, and a sample of 10⁶."""
+    from scipy.stats import chi2
+
+    q = unc.local_limit(m, budget)
+    assert chi2.sf(q, m + 2) - chi2.sf(q, m) == pytest.approx(budget, rel=1e-4)
+    x = np.random.default_rng(m).chisquare(m, 1_000_000)
+    assert np.mean(np.where(x > q, x / m - 1.0, 0.0)) == pytest.approx(budget, rel=0.1)
+    # Never less significant than LOCAL_MAX_ALPHA, whatever the budget.
+    assert unc.local_limit(m, 10.0) == pytest.approx(chi2.isf(unc.LOCAL_MAX_ALPHA, m))
+    assert unc.local_limit(m, 0.0) == math.inf
+
+
+def test_a_local_view_counts_the_mean_excess_of_a_neighbourhood() -> None:
+    """A 2 × 2 patch of held-out residuals 3σ off on a 7 × 7 lattice of unit noise:
+    a node next to it sees (4 · 9 − 9 · 1) / 9 = 3 over its 3 × 3 neighbourhood, a node
+    two steps away nothing; what is already accounted for raises the bar."""
+    rows, cols = (a.ravel() for a in np.indices((7, 7)))
+    res = np.zeros((49, 2))
+    patch = (rows >= 2) & (rows <= 3) & (cols >= 2) & (cols <= 3)
+    res[patch] = 3.0
+    ones = np.ones((49, 2))
+    got = unc._local_excess(res, (7, 7), rows, cols, ones, ones, 1, 0.01)
+    at = lambda r, c: got[r * 7 + c]  # noqa: E731
+    np.testing.assert_allclose(at(3, 3), [3.0, 3.0])  # all four patch nodes around it
+    np.testing.assert_allclose(at(1, 1), [(9.0 - 9.0) / 9.0] * 2)  # one patch node: 9 < q·9
+    np.testing.assert_allclose(at(6, 6), [0.0, 0.0])
+    # With the four already explained (a model error of 9 there), nothing is left.
+    known = ones.copy()
+    known[patch] += 9.0
+    assert not unc._local_excess(res, (7, 7), rows, cols, ones, known, 1, 0.01).any()
+
+
+def test_the_spectral_view_finds_a_periodic_error_below_the_noise() -> None:
+    """A ripple 0.5 σ in amplitude, three steps long along x, under unit noise on a
+    25 × 25 lattice: no node or neighbourhood shows it, the cosine spectrum gathers it
+    — its mean square 0.125, spread over the plate, found on every seed (0.08–0.14)
+    and on average within 10 %; on the noise alone nothing is found."""
+    rows, cols = (a.ravel() for a in np.indices((25, 25)))
+    ones = np.ones((625, 2))
+    found = []
+    for seed in range(5):
+        noise = np.random.default_rng(seed).normal(0.0, 1.0, (625, 2))
+        assert not unc._spectral_excess(noise, (25, 25), rows, cols, ones).any()
+        ripple = noise.copy()
+        ripple[:, 0] += 0.5 * np.cos(2 * np.pi * cols / 3.0)
+        got = unc._spectral_excess(ripple, (25, 25), rows, cols, ones)
+        assert np.ptp(got[:, 0]) == 0.0 and not got[:, 1].any()
+        found.append(got[0, 0])
+    assert min(found) > 0.06
+    assert np.mean(found) == pytest.approx(0.125, rel=0.1)
+
+
+def test_a_lead_screw_ripple_under_the_noise_is_in_the_uncertainty(monkeypatch) -> None:
+    """The measuring table (a 0.3 µm lead-screw ripple three steps long) on 25 × 25
+    nodes read once, poly 1: honest with the spectral view (1.17 measured), under-stated
+    2.6× without it."""
+    plate = Plate(25, 25, 8.0, 8.0)
+    device = SimulatedDevice.measuring_table(plate)
+    sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=26)
+    params = FitParams(method="poly", degree=1)
+    rms, within = _ratio(fit(sim.measurement, params).model, device, plate)
+    assert 0.6 <= rms <= 1.6 and within >= 0.8
+    monkeypatch.setattr(unc, "_spectral_excess", lambda res, *args: np.zeros_like(res))
+    assert _ratio(fit(sim.measurement, params).model, device, plate)[0] > 2.0
