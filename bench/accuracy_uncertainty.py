@@ -9,9 +9,16 @@
    (the test's designed plate-level rate is 1 %): the 13 × 20 scanner, then small lens and
    scanner plates, where the reference model misfits a little.
 3. Detection: plates with three crosses 40 µm off, the share where exactly those are listed.
+4. With ``--families``: ``auto`` on every case of ``accuracy_families`` (distortions written
+   independently of the simulator) and ``accuracy_methods`` (its lenses, scanners and
+   tables), two noise draws each: the share of (case, draw) that meets both targets in
+   both directions, and the ones that do not. One calibration's RMS is itself random:
+   where a few parameters' errors dominate (a lens model on 9 × 13 read five times),
+   draws of an exactly right uncertainty spread over 0.4–1.4.
 
     .venv/bin/python bench/accuracy_uncertainty.py            # about two minutes
     .venv/bin/python bench/accuracy_uncertainty.py --plates 1000
+    .venv/bin/python bench/accuracy_uncertainty.py --families # about six minutes more
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -79,23 +87,16 @@ def calibration_rows(seeds: int) -> list[str]:
             sim = simulate_plate(plate, dev, repetitions=reps, noise_um=1.0, seed=seed)
             result = fit(sim.measurement, FitParams(**params))
             method = result.params.method
-            rng = np.random.default_rng(1000 + seed)
-            x0, x1, y0, y1 = plate.extent
-            xy = rng.uniform([x0, y0], [x1, y1], (20_000, 2))
-            uv = dev.distort(xy)
-            for d, res, truth in (
-                ("forward", result.model.forward(uv, uncertainty=True), xy),
-                ("inverse", result.model.inverse(xy, uncertainty=True), uv),
+            for d, (rms, share) in zip(
+                ("forward", "inverse"), _ratios(result.model, dev, plate, seed), strict=True
             ):
-                z = (res.points - truth) / res.uncertainty
-                z = z[np.isfinite(z).all(axis=1)]
-                ratios[d].append(float(np.sqrt(np.mean(z**2))))
-                within[d].append(float(np.mean(np.all(np.abs(z) <= 2.5, axis=1))))
+                ratios[d].append(rms)
+                within[d].append(share)
         cells = []
         for d in ("forward", "inverse"):
             r, w = float(np.mean(ratios[d])), float(np.min(within[d]))
             lo, hi = min(ratios[d]), max(ratios[d])
-            verdict = "ok" if lo >= 0.6 and hi <= 1.6 and w >= 0.8 else "FAIL"
+            verdict = "ok" if honest(lo, w) and honest(hi, w) else "FAIL"
             cells.append(f"{r:5.2f} [{lo:.2f}–{hi:.2f}] {w:6.1%} {verdict}")
         label = f"{name} {plate.rows}×{plate.cols} ℓ={reps} {params['method']}"
         rows.append(f"| {label:<42} | {method:<8} | {cells[0]:<28} | {cells[1]:<28} |")
@@ -151,10 +152,65 @@ def false_alarm_rows(plates: int) -> list[str]:
     return rows
 
 
+def honest(rms: float, within: float) -> bool:
+    return 0.6 <= rms <= 1.6 and within >= 0.8
+
+
+def _ratios(model: Any, device: Any, plate: Plate, seed: int) -> list[tuple[float, float]]:
+    """(RMS of error / uncertainty, share within 2.5 σ), forward and inverse, at 20 000
+    random plate points."""
+    x0, x1, y0, y1 = plate.extent
+    xy = np.random.default_rng(1000 + seed).uniform([x0, y0], [x1, y1], (20_000, 2))
+    uv = device.distort(xy)
+    out = []
+    for res, truth in (
+        (model.forward(uv, uncertainty=True), xy),
+        (model.inverse(xy, uncertainty=True), uv),
+    ):
+        z = (res.points - truth) / res.uncertainty
+        z = z[np.isfinite(z).all(axis=1)]
+        within = float(np.mean(np.all(np.abs(z) <= 2.5, axis=1)))
+        out.append((float(np.sqrt(np.mean(z**2))), within))
+    return out
+
+
+def family_rows(draws: int) -> list[str]:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import accuracy_families as af
+    import accuracy_methods as am
+
+    holes = {"missing_fraction": 0.08, "missing_corner": True, "dropout_fraction": 0.02}
+    total = met = 0
+    failing = []
+    for case in af.cases() + am.cases(False):
+        for draw in range(draws):
+            sim = simulate_plate(
+                case.plate,
+                case.device,
+                repetitions=case.repetitions,
+                noise_um=1.0,
+                seed=case.seed + 100 * draw,
+                **(holes if case.holes else {}),  # type: ignore[arg-type]
+            )
+            result = fit(sim.measurement, FitParams(method="auto"))
+            got = _ratios(result.model, case.device, case.plate, draw)
+            total += 1
+            if all(honest(*g) for g in got):
+                met += 1
+                continue
+            cells = "  ".join(f"{r:.2f} {w:.0%}" for r, w in got)
+            failing.append(
+                f"  {case.name:<24} ℓ={case.repetitions} draw {draw} "
+                f"{result.params.method:<8} {cells}"
+            )
+    return [f"auto on {total} (case, draw): {met} ({met / total:.0%}) meet both targets", *failing]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--seeds", type=int, default=3, help="plates per calibration case")
     ap.add_argument("--plates", type=int, default=200, help="clean plates for the false-alarm rate")
+    ap.add_argument("--families", action="store_true", help="also auto on every families case")
     args = ap.parse_args()
     now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     py = platform.python_version()
@@ -177,6 +233,11 @@ def main() -> None:
     print("other clean plates:")
     for line in false_alarm_rows(args.plates):
         print(line)
+    if args.families:
+        print()
+        print("independent families (forward, inverse: RMS of error / uncertainty, within 2.5σ):")
+        for line in family_rows(2):
+            print(line, flush=True)
 
 
 if __name__ == "__main__":

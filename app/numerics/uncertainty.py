@@ -12,8 +12,9 @@ device. Per output coordinate c and plate node i,
   from the second differences along rows and columns of the residuals of a low-degree
   fit and of the calibration's own (a smooth distortion has almost none, noise has
   Var = 6σ²) and, for a poly or radial calibration, its residuals' mean square over
-  their degrees of freedom, the smallest; in the forward direction mapped to plate mm
-  at each node through the calibration's own slope there (:func:`node_noise_mm`);
+  their degrees of freedom: the smallest, pooled with those that agree with it within
+  their sampling errors (:func:`pooled_noise`); in the forward direction mapped to plate
+  mm at each node through the calibration's own slope there (:func:`node_noise_mm`);
 - h_i the leverage of node i: exact for the polynomial (the hat matrix of its
   weighted design) and the radial model (of its Jacobian at the solution); for the
   refitted methods, the mean leverage the cross-validation implies
@@ -31,9 +32,13 @@ device. Per output coordinate c and plate node i,
   two degrees higher sees (the mean square of their difference at the nodes less its
   noise kσ²/n, beyond its standard error σ²√(2k)/n: k extra terms resolve a misfit they
   can follow √(n/k) times finer than the held-out residuals, whose noise fills all n
-  nodes). For a bilinear table through every node (combined, k = 1; interp's table of the
-  readings) at most its error between the nodes estimated a posteriori (its difference from
-  the bicubic spline through the same values): held-out nodes judge such a map across a
+  nodes). Then what those views and the noise leave unexplained, by three more: each
+  node and each 3 × 3 neighbourhood (:func:`_local_excess`, within a budget of false
+  detections), and the cosine spectrum of the held-out residuals, where a periodic
+  error below every node's noise gathers (:func:`_spectral_excess`). For a bilinear
+  table through every node (combined, k = 1; interp's table of the readings) at most its
+  error between the nodes estimated a posteriori (its difference from the bicubic spline
+  through the same values): held-out nodes judge such a map across a
   gap of two steps, it is used across one, and the gap overstated its error 2×. For any
   other residual map (a spline, a coarser table) on a plate read at least
   three times, at most what held-out readings show at full density
