@@ -32,9 +32,10 @@ device. Per output coordinate c and plate node i,
   two degrees higher sees (the mean square of their difference at the nodes less its
   noise kσ²/n, beyond its standard error σ²√(2k)/n: k extra terms resolve a misfit they
   can follow √(n/k) times finer than the held-out residuals, whose noise fills all n
-  nodes). Then what those views and the noise leave unexplained, by three more: each
-  node and each 3 × 3 neighbourhood (:func:`_local_excess`, within a budget of false
-  detections), and the cosine spectrum of the held-out residuals, where a periodic
+  nodes); for a radial calibration the misfit four more radial terms see
+  (:func:`_nested_radial`). Then what those views and the noise leave unexplained, by
+  three more: each node and each 3 × 3 neighbourhood (:func:`_local_excess`, within a
+  budget of false detections), and the cosine spectrum of the held-out residuals, where a periodic
   error below every node's noise gathers (:func:`_spectral_excess`). For a bilinear
   table through every node (combined, k = 1; interp's table of the readings) at most its
   error between the nodes estimated a posteriori (its difference from the bicubic spline
@@ -90,6 +91,7 @@ from .crossval import (
     CrossValidation,
     cross_validate,
     fold_ids,
+    forward_jacobian,
     held_out_readings,
     held_out_residuals,
     projection_residuals,
@@ -541,7 +543,7 @@ def uncertainty_of(
     noise_x = node_noise_mm(model, data, noise_u)
     noise_dev = np.broadcast_to(np.asarray(noise_u, dtype=np.float64), noise_x.shape)
     # A polynomial's model error as the polynomial two degrees higher sees it.
-    nested = (
+    nested: list[FloatArray | None] = (
         [None, None]
         if params.method != "poly"
         else [
@@ -549,6 +551,14 @@ def uncertainty_of(
             _nested_excess(X, fit_inv, w, params.degree, noise_dev.mean(axis=0)),
         ]
     )
+    if params.method == "radial":
+        nested = [_nested_radial(U, X, w, params, noise_x, "radial forward"), None]
+        if model.inverse_mode == "exact" and nested[0] is not None:
+            # The exact inverse's misfit is the forward's through its slope: −J⁻¹ m.
+            slope = np.linalg.inv(forward_jacobian(model, U))
+            nested[1] = np.einsum("nck,nk->nc", slope**2, nested[0])
+        else:
+            nested[1] = _nested_radial(X, U, w, params, noise_dev, "radial inverse")
     maps: list[UncertaintyMap] = []
     info: dict[str, Any] = {}
     for k, (name, noise, h, cv_res) in enumerate(
@@ -566,7 +576,7 @@ def uncertainty_of(
         bias2 = np.maximum(_systematic(cv_res, data, rows, cols, held_var), excess[None, :])
         seen = nested[k]
         if seen is not None:
-            bias2 = np.maximum(bias2, seen[None, :])
+            bias2 = np.maximum(bias2, seen if seen.ndim == 2 else seen[None, :])
         # The local and spectral views test what the noise and the plate-wide views
         # leave unexplained (the largest of several noisy views of one model error is
         # biased high); each local view may add a tenth of the noise term in false
@@ -650,6 +660,67 @@ def _nested_excess(
     mean_sq = (richer - own) / n
     se = noise * math.sqrt(2.0 * k) / n
     return np.asarray(np.maximum(0.0, mean_sq - noise * k / n - se))
+
+
+#: A radial calibration's model error is also measured against this many more radial
+#: terms (r^(2n+2) … in the normalised radius), where the plate has room for them.
+NESTED_RADIAL_TERMS = 4
+#: ... counted where their energy exceeds its noise by this many standard errors.
+NESTED_RADIAL_Z = 2.0
+
+
+def _nested_radial(
+    inputs: FloatArray,
+    outputs: FloatArray,
+    w: FloatArray,
+    params: FitParams,
+    noise: FloatArray,
+    what: str,
+) -> FloatArray | None:
+    """(n, 2) squared model error of a radial map at each node as
+    :data:`NESTED_RADIAL_TERMS` more radial terms see it: the fit's residuals, whitened
+    by their noise ``noise`` (n, 2), projected onto the extra terms' columns beyond the
+    fit's own Jacobian; where the projection's energy exceeds its noise, χ²(K), by
+    :data:`NESTED_RADIAL_Z` standard errors √(2K), the projected field squared less its
+    noise (the extra columns' leverage) at each node, else 0. None where the plate has no
+    room (fewer than four residuals per parameter) or the fit fails.
+
+    A lens whose radial profile the polynomial in r² cannot follow (an equidistant
+    fisheye's arctangent) leaves a residual that oscillates along the radius, below a
+    node's noise and changing sign from node to node: the richer radial polynomial follows
+    it with few extra parameters, so it is resolved as a polynomial's misfit is by
+    :func:`_nested_excess`."""
+    n = inputs.shape[0]
+    try:
+        fit = fit_radial_map(inputs, outputs, w, params.radial_terms, params.tangential, what=what)
+    except CalibrationError:
+        return None
+    J = fit.jacobian
+    if J.shape[0] < 4 * (J.shape[1] + NESTED_RADIAL_TERMS):
+        return None
+    m = fit.map
+    d = (inputs - np.asarray(m.center)) / m.scale
+    r2 = np.sum(d * d, axis=1)
+    M = m.affine[:, 1:]
+    extra = []
+    for j in range(len(m.radial) + 1, len(m.radial) + 1 + NESTED_RADIAL_TERMS):
+        a, b = d[:, 0] * r2**j, d[:, 1] * r2**j
+        extra.append(np.concatenate([M[0, 0] * a + M[0, 1] * b, M[1, 0] * a + M[1, 1] * b]))
+    E = np.stack(extra, axis=1) * fit.sqrt_weights[:, None]
+    # Rows whitened: a weighted residual's noise is sw² σ² in the solver's output units.
+    sd = fit.sqrt_weights * np.sqrt(np.concatenate([noise[:, 0], noise[:, 1]])) / fit.output_scale
+    with np.errstate(divide="ignore", invalid="ignore"):
+        white = np.where(sd > 0, 1.0 / sd, 0.0)
+    q_own, _ = np.linalg.qr(J * white[:, None])
+    Ew = E * white[:, None]
+    q_extra, _ = np.linalg.qr(Ew - q_own @ (q_own.T @ Ew))
+    field = q_extra @ (q_extra.T @ (fit.weighted_residuals * white))
+    k = NESTED_RADIAL_TERMS
+    if float(field @ field) <= k + NESTED_RADIAL_Z * math.sqrt(2.0 * k):
+        return np.zeros((n, 2))
+    excess = np.maximum(0.0, field**2 - np.sum(q_extra**2, axis=1))
+    flat = np.concatenate([noise[:, 0], noise[:, 1]])
+    return np.stack([excess[:n] * flat[:n], excess[n:] * flat[n:]], axis=1)
 
 
 def interpolates_every_node(model: CalibrationModel) -> bool:

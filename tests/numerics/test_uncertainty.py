@@ -879,3 +879,35 @@ def test_a_lead_screw_ripple_under_the_noise_is_in_the_uncertainty(monkeypatch) 
     assert 0.6 <= rms <= 1.6 and within >= 0.8
     monkeypatch.setattr(unc, "_spectral_excess", lambda res, *args: np.zeros_like(res))
     assert _ratio(fit(sim.measurement, params).model, device, plate)[0] > 2.0
+
+
+def test_a_fisheyes_radial_misfit_under_the_noise_is_in_the_uncertainty(monkeypatch) -> None:
+    """A 120° equidistant fisheye on 17 × 25 nodes read once, radial 4: the lens model's
+    misfit (0.5 µm RMS, oscillating along the radius, under 1–4 µm of plate-unit noise)
+    is seen by four more radial terms: RMS of error / uncertainty 1.09, 2.19 without."""
+    plate = camera_plate(17, 25)
+    device = Fisheye(plate, 120.0)
+    sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=18)  # type: ignore[arg-type]
+    params = FitParams(method="radial", radial_terms=4)
+    model = fit(sim.measurement, params).model
+    rms, within = _ratio(model, device, plate)
+    assert 0.6 <= rms <= 1.6 and within >= 0.8
+    monkeypatch.setattr(unc, "_nested_radial", lambda *args: None)
+    assert _ratio(fit(sim.measurement, params).model, device, plate)[0] > 1.8
+
+
+def test_the_nested_radial_view_sees_nothing_on_an_exact_lens() -> None:
+    """Brown–Conrady itself on 17 × 25 nodes read once, for several noise draws: the
+    extra radial terms' energy stays within its noise, so no model error is stated."""
+    plate = camera_plate(17, 25)
+    device = SimulatedDevice.camera_lens("brown-barrel", plate)
+    data_params = FitParams(method="radial", radial_terms=4)
+    quiet = 0
+    for seed in range(6):
+        sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=seed)
+        U, X, w, _, _ = NodeData.of_measurement(sim.measurement).flat()
+        noise = np.full(U.shape, 1e-6)  # 1 µm in mm²
+        got = unc._nested_radial(U, X, w, data_params, noise, "radial forward")
+        assert got is not None and got.shape == U.shape
+        quiet += not got.any()
+    assert quiet >= 5
