@@ -80,6 +80,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from scipy.fft import dctn
+from scipy.ndimage import uniform_filter
 from scipy.optimize import brentq
 from scipy.stats import chi2
 
@@ -863,18 +864,23 @@ def _local_excess(
     polynomial in r² cannot follow) drowns in the plate-wide mean; the squares of its
     neighbourhood, or of the node itself, keep it."""
     ok = np.isfinite(cv_res).all(axis=1)
-    squares = np.zeros((*shape, 2))
-    expected = np.zeros((*shape, 2))
-    count = np.zeros(shape)
-    squares[rows[ok], cols[ok]] = cv_res[ok] ** 2
-    known = np.zeros((*shape, 2))
-    expected[rows[ok], cols[ok]] = noise_var[ok]
-    known[rows[ok], cols[ok]] = known_var[ok]
-    count[rows[ok], cols[ok]] = 1.0
-    m, sq, ex, kn = (_box(a, radius) for a in (count, squares, expected, known))
+    if radius == 0:  # each node alone: no grid needed
+        sq = np.where(ok[:, None], cv_res, 0.0) ** 2
+        with np.errstate(invalid="ignore"):
+            seen = ok[:, None] & (sq > local_limit(1, round(budget, 6)) * known_var)
+        return np.asarray(np.where(seen, sq - noise_var, 0.0))
+    # One grid for the four sums: the node count, the squares, the noise, the known.
+    grid = np.zeros((*shape, 7))
+    grid[rows[ok], cols[ok]] = np.concatenate(
+        [np.ones((int(ok.sum()), 1)), cv_res[ok] ** 2, noise_var[ok], known_var[ok]], axis=1
+    )
+    sums = _box(grid, radius)
+    m, sq, ex, kn = sums[..., 0], sums[..., 1:3], sums[..., 3:5], sums[..., 5:7]
     counts = np.rint(m).astype(np.int64)
-    limits = {k: local_limit(k, round(budget, 6)) / k for k in np.unique(counts) if k > 0}
-    limit = np.vectorize(lambda k: limits.get(k, np.inf), otypes=[float])(counts)
+    per_count = np.full(int(counts.max()) + 1, np.inf)
+    for k in np.unique(counts[counts > 0]):
+        per_count[k] = local_limit(int(k), round(budget, 6)) / k
+    limit = per_count[counts]
     with np.errstate(invalid="ignore"):
         seen = sq > limit[..., None] * kn
     local = np.where(seen, (sq - ex) / np.maximum(m, 1.0)[..., None], 0.0)
@@ -885,6 +891,12 @@ def _local_excess(
 SPECTRAL_ALPHA = 0.001
 #: Cosines of total order i + j up to this are not tested by the spectral view.
 SPECTRAL_SLOWEST = 3
+
+
+@lru_cache(maxsize=64)
+def _spectral_limit(tested: int) -> float:
+    """χ²(1) quantile at SPECTRAL_ALPHA / ``tested`` (Bonferroni)."""
+    return float(chi2.isf(SPECTRAL_ALPHA / tested, 1))
 
 
 def _spectral_excess(
@@ -913,7 +925,7 @@ def _spectral_excess(
     # also carry the prediction's own error, smooth and correlated within a fold.
     i, j = np.indices(shape)
     fast = i + j > SPECTRAL_SLOWEST
-    limit = float(chi2.isf(SPECTRAL_ALPHA / max(int(fast.sum()), 1), 1))
+    limit = _spectral_limit(max(int(fast.sum()), 1))
     for c in range(2):
         with np.errstate(divide="ignore", invalid="ignore"):
             standardised = cv_res[ok, c] / np.sqrt(known_var[ok, c])
@@ -935,15 +947,13 @@ def _spectral_excess(
 
 
 def _box(a: FloatArray, radius: int) -> FloatArray:
-    """Sums over each node's (2·radius + 1)² neighbourhood of a (rows, cols, ...) grid."""
-    rows, cols = a.shape[:2]
+    """Sums over each node's (2·radius + 1)² neighbourhood of a (rows, cols, ...) grid
+    (outside the grid counts 0)."""
+    if radius == 0:
+        return a.copy()
     width = 2 * radius + 1
-    padded = np.pad(a, [(radius, radius), (radius, radius)] + [(0, 0)] * (a.ndim - 2))
-    out = np.zeros_like(a)
-    for i in range(width):
-        for j in range(width):
-            out += padded[i : i + rows, j : j + cols]
-    return out
+    size = (width, width) + (1,) * (a.ndim - 2)
+    return np.asarray(uniform_filter(a, size=size, mode="constant") * (width * width))
 
 
 def _smoothed(
