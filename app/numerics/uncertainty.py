@@ -863,7 +863,7 @@ def _local_excess(
     fisheye) smooths away, and a local one (a lens's cusp at its centre, which even
     polynomial in r² cannot follow) drowns in the plate-wide mean; the squares of its
     neighbourhood, or of the node itself, keep it."""
-    ok: BoolArray = np.isfinite(cv_res).all(axis=1)
+    ok: BoolArray = np.asarray(np.isfinite(cv_res).all(axis=1))
     if radius == 0:  # each node alone: no grid needed
         sq = np.where(ok[:, None], cv_res, 0.0) ** 2
         with np.errstate(invalid="ignore"):
