@@ -248,8 +248,9 @@ def pooled_noise(parts: tuple[tuple[FloatArray, FloatArray, str], ...]) -> Noise
         v = np.array([p[0][c] for p in parts])
         n = np.maximum(np.array([p[1][c] for p in parts]), 1.0)
         good = np.isfinite(v) & (v > 0)
-        if not good.any():
+        if not good.any():  # noise-free readings: no estimate above 0
             variance[c], dof[c] = float(np.nanmax(np.append(v, 0.0))), 1.0
+            used.append(parts[0][2])
             continue
         s = int(np.argmin(np.where(good, v, np.inf)))
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -556,8 +557,18 @@ def uncertainty_of(
         nested = [_nested_radial(U, X, w, params, noise_x, "radial forward"), None]
         if model.inverse_mode == "exact" and nested[0] is not None:
             # The exact inverse's misfit is the forward's through its slope: −J⁻¹ m.
-            slope = np.linalg.inv(forward_jacobian(model, U))
-            nested[1] = np.einsum("nck,nk->nc", slope**2, nested[0])
+            jac = forward_jacobian(model, U)
+            det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+            adjugate = np.stack(
+                [
+                    np.stack([jac[:, 1, 1], -jac[:, 0, 1]], axis=-1),
+                    np.stack([-jac[:, 1, 0], jac[:, 0, 0]], axis=-1),
+                ],
+                axis=1,
+            )
+            with np.errstate(divide="ignore", invalid="ignore"):
+                through = np.einsum("nck,nk->nc", adjugate**2, nested[0]) / (det**2)[:, None]
+            nested[1] = np.where(np.isfinite(through), through, 0.0)
         else:
             nested[1] = _nested_radial(X, U, w, params, noise_dev, "radial inverse")
     maps: list[UncertaintyMap] = []

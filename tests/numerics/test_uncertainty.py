@@ -892,6 +892,13 @@ def test_a_fisheyes_radial_misfit_under_the_noise_is_in_the_uncertainty(monkeypa
     model = fit(sim.measurement, params).model
     rms, within = _ratio(model, device, plate)
     assert 0.6 <= rms <= 1.6 and within >= 0.8
+    # The exact inverse: the forward's misfit through the forward's slope, −J⁻¹ m (1.04).
+    exact = fit(sim.measurement, FitParams(method="radial", radial_terms=4, inverse="exact"))
+    xy = points_on_plate(plate, 20_000, seed=3)
+    res = exact.model.inverse(xy, uncertainty=True)
+    z = (res.points - device.distort(xy)) / res.uncertainty
+    assert 0.6 <= float(np.sqrt(np.mean(z**2))) <= 1.6
+    assert np.mean(np.all(np.abs(z) <= 2.5, axis=1)) >= 0.8
     monkeypatch.setattr(unc, "_nested_radial", lambda *args: None)
     assert _ratio(fit(sim.measurement, params).model, device, plate)[0] > 1.8
 
