@@ -1190,11 +1190,18 @@ def _scores(
     )
 
 
+#: The RMS of the smallest 98 % of normal deviations over σ: √(1 − 2cφ(c)/0.98) at
+#: c = Φ⁻¹(0.99); the trimmed RMS over it estimates σ, as 1.4826 · MAD does.
+TRIMMED_RMS_SCALE = 0.934593
+
+
 def _standardised(d: FloatArray, ok: BoolArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """(Σ_c ((d_c − m_c)/s_c)², m, s): m the median, s the robust scale per coordinate —
     the larger of the MAD's (robust to the misplaced crosses themselves) and the RMS
-    without the largest 2 % (honest about tails heavier than a normal's, which a
-    distortion faster than the plate step gives a clean plate), floored at
+    without the largest 2 % over :data:`TRIMMED_RMS_SCALE` (honest about tails heavier
+    than a normal's, which a distortion faster than the plate step gives a clean plate;
+    without the correction it read σ 6.5 % low, and lens plates' false alarms were
+    1.5–3.5 % for a designed 1 %), floored at
     SCALE_FLOOR_UM (on noise-free data every residual is rounding)."""
     kept = d[ok]
     n = kept.shape[0]
@@ -1206,7 +1213,7 @@ def _standardised(d: FloatArray, ok: BoolArray) -> tuple[FloatArray, FloatArray,
     keep = min(max(int(n * 0.98), 3), n)
     # One partition for both: the middle (the MAD) and the smallest 98 % (the trimmed RMS).
     part = np.partition(dev, sorted({*middle, keep - 1}), axis=0)
-    trimmed = np.sqrt(np.mean(part[:keep] ** 2, axis=0))
+    trimmed = np.sqrt(np.mean(part[:keep] ** 2, axis=0)) / TRIMMED_RMS_SCALE
     s = np.maximum(np.maximum(MAD_SCALE * _middle(part, middle), trimmed), SCALE_FLOOR_UM)
     return np.sum(((d - med) / s) ** 2, axis=1), med, s
 
