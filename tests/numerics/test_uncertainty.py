@@ -821,7 +821,8 @@ def test_a_local_view_spends_its_budget_of_false_detections(m: int, budget: floa
     q = unc.local_limit(m, budget)
     assert chi2.sf(q, m + 2) - chi2.sf(q, m) == pytest.approx(budget, rel=1e-4)
     x = np.random.default_rng(m).chisquare(m, 1_000_000)
-    assert np.mean(np.where(x > q, x / m - 1.0, 0.0)) == pytest.approx(budget, rel=0.1)
+    # (a rare tail: for m = 1 and the smaller budget about 90 of the 10⁶ are beyond q)
+    assert np.mean(np.where(x > q, x / m - 1.0, 0.0)) == pytest.approx(budget, rel=0.3)
     # Never less significant than LOCAL_MAX_ALPHA, whatever the budget.
     assert unc.local_limit(m, 10.0) == pytest.approx(chi2.isf(unc.LOCAL_MAX_ALPHA, m))
     assert unc.local_limit(m, 0.0) == math.inf
