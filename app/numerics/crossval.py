@@ -174,6 +174,23 @@ def forward_jacobian(model: CalibrationModel, U: FloatArray) -> FloatArray:
     return jac
 
 
+def inverse_jacobian(model: CalibrationModel, U: FloatArray) -> FloatArray:
+    """(n, 2, 2) ∂u/∂x of ``model``'s exact inverse at the images of device points ``U``:
+    the inverse of :func:`forward_jacobian` by its adjugate (not finite where the
+    forward's slope is singular)."""
+    jac = forward_jacobian(model, U)
+    det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+    adjugate = np.stack(
+        [
+            np.stack([jac[:, 1, 1], -jac[:, 0, 1]], axis=-1),
+            np.stack([-jac[:, 1, 0], jac[:, 0, 0]], axis=-1),
+        ],
+        axis=1,
+    )
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.asarray(adjugate / det[:, None, None])
+
+
 def exact_inverse_held_out(
     model: CalibrationModel, data: NodeData, forward_um: FloatArray
 ) -> FloatArray:
@@ -181,14 +198,8 @@ def exact_inverse_held_out(
     held-out residuals ``forward_um`` (µm): a fold's fit F₋ misses node i by
     r = x_i − F₋(u_i), so its exact inverse at x_i is u_i + J⁻¹ r to first order (J the
     forward's slope at the node) and the held-out residual u_i − F₋⁻¹(x_i) is −J⁻¹ r."""
-    U = data.flat()[0]
-    jac = forward_jacobian(model, U)
-    r = forward_um / UM_PER_MM
-    det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        du = (jac[:, 1, 1] * r[:, 0] - jac[:, 0, 1] * r[:, 1]) / det
-        dv = (jac[:, 0, 0] * r[:, 1] - jac[:, 1, 0] * r[:, 0]) / det
-    return np.asarray(-np.stack([du, dv], axis=1))
+    slope = inverse_jacobian(model, data.flat()[0])
+    return np.asarray(-np.einsum("nck,nk->nc", slope, forward_um / UM_PER_MM))
 
 
 #: Above this many nodes a thin-plate map's folds hold its base fixed and take the

@@ -92,9 +92,9 @@ from .crossval import (
     CrossValidation,
     cross_validate,
     fold_ids,
-    forward_jacobian,
     held_out_readings,
     held_out_residuals,
+    inverse_jacobian,
     projection_residuals,
 )
 from .errors import CalibrationError
@@ -557,17 +557,9 @@ def uncertainty_of(
         nested = [_nested_radial(U, X, w, params, noise_x, "radial forward"), None]
         if model.inverse_mode == "exact" and nested[0] is not None:
             # The exact inverse's misfit is the forward's through its slope: −J⁻¹ m.
-            jac = forward_jacobian(model, U)
-            det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
-            adjugate = np.stack(
-                [
-                    np.stack([jac[:, 1, 1], -jac[:, 0, 1]], axis=-1),
-                    np.stack([-jac[:, 1, 0], jac[:, 0, 0]], axis=-1),
-                ],
-                axis=1,
-            )
-            with np.errstate(divide="ignore", invalid="ignore"):
-                through = np.einsum("nck,nk->nc", adjugate**2, nested[0]) / (det**2)[:, None]
+            slope = inverse_jacobian(model, U)
+            with np.errstate(invalid="ignore"):
+                through = np.einsum("nck,nk->nc", slope**2, nested[0])
             nested[1] = np.where(np.isfinite(through), through, 0.0)
         else:
             nested[1] = _nested_radial(X, U, w, params, noise_dev, "radial inverse")
@@ -720,7 +712,8 @@ def _nested_radial(
         extra.append(np.concatenate([M[0, 0] * a + M[0, 1] * b, M[1, 0] * a + M[1, 1] * b]))
     E = np.stack(extra, axis=1) * fit.sqrt_weights[:, None]
     # Rows whitened: a weighted residual's noise is sw² σ² in the solver's output units.
-    sd = fit.sqrt_weights * np.sqrt(np.concatenate([noise[:, 0], noise[:, 1]])) / fit.output_scale
+    flat = np.concatenate([noise[:, 0], noise[:, 1]])  # x rows, then y rows
+    sd = fit.sqrt_weights * np.sqrt(flat) / fit.output_scale
     with np.errstate(divide="ignore", invalid="ignore"):
         white = np.where(sd > 0, 1.0 / sd, 0.0)
     q_own, _ = np.linalg.qr(J * white[:, None])
@@ -731,7 +724,6 @@ def _nested_radial(
     if float(field @ field) <= k + NESTED_RADIAL_Z * math.sqrt(2.0 * k):
         return np.zeros((n, 2))
     excess = np.maximum(0.0, field**2 - np.sum(q_extra**2, axis=1))
-    flat = np.concatenate([noise[:, 0], noise[:, 1]])
     return np.stack([excess[:n] * flat[:n], excess[n:] * flat[n:]], axis=1)
 
 
@@ -875,10 +867,11 @@ def _local_excess(
     polynomial in r² cannot follow) drowns in the plate-wide mean; the squares of its
     neighbourhood, or of the node itself, keep it."""
     ok: BoolArray = np.asarray(np.isfinite(cv_res).all(axis=1))
+    budget = round(budget, 6)  # the limits are memoised on it
     if radius == 0:  # each node alone: no grid needed
         sq = np.where(ok[:, None], cv_res, 0.0) ** 2
         with np.errstate(invalid="ignore"):
-            seen = ok[:, None] & (sq > local_limit(1, round(budget, 6)) * known_var)
+            seen = ok[:, None] & (sq > local_limit(1, budget) * known_var)
         return np.asarray(np.where(seen, sq - noise_var, 0.0))
     # One grid for the four sums: the node count, the squares, the noise, the known.
     grid = np.zeros((*shape, 7))
@@ -890,7 +883,7 @@ def _local_excess(
     counts = np.rint(m).astype(np.int64)
     per_count = np.full(int(counts.max()) + 1, np.inf)
     for k in np.unique(counts[counts > 0]):
-        per_count[k] = local_limit(int(k), round(budget, 6)) / k
+        per_count[k] = local_limit(int(k), budget) / k
     limit = per_count[counts]
     with np.errstate(invalid="ignore"):
         seen = sq > limit[..., None] * kn
@@ -960,8 +953,6 @@ def _spectral_excess(
 def _box(a: FloatArray, radius: int) -> FloatArray:
     """Sums over each node's (2·radius + 1)² neighbourhood of a (rows, cols, ...) grid
     (outside the grid counts 0)."""
-    if radius == 0:
-        return a.copy()
     width = 2 * radius + 1
     size = (width, width) + (1,) * (a.ndim - 2)
     return np.asarray(uniform_filter(a, size=size, mode="constant") * (width * width))
