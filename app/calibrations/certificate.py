@@ -294,11 +294,10 @@ def method_text(method: str, params: Mapping[str, Any]) -> str:
         if interpolant == "bilinear":
             text += f", bilinear residual map every {params.get('residual_step', 1)} nodes"
         else:
-            text += (
-                ", thin-plate spline residual map through every node"
-                if interpolant == "tps"
-                else ", smoothing spline residual map at every node"
-            )
+            text += {
+                "tps": ", thin-plate spline residual map through every node",
+                "tps-smooth": ", thin-plate smoothing spline residual map at every node",
+            }.get(interpolant, ", smoothing spline residual map at every node")
     return text
 
 

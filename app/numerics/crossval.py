@@ -202,9 +202,12 @@ def exact_inverse_held_out(
     return np.asarray(-np.einsum("nck,nk->nc", slope, forward_um / UM_PER_MM))
 
 
-#: Above this many nodes a thin-plate map's folds hold its base fixed and take the
-#: spline's leave-out in closed form (the base's leverage is under 5 % there); below,
-#: each fold is refitted, base and spline.
+#: Above this many nodes an interpolating thin-plate map's folds hold its base fixed and
+#: take the spline's leave-out in closed form (the base's leverage is under 5 % there);
+#: below, each fold is refitted, base and spline. A smoothing map's folds are always
+#: refitted: its λ, chosen on the whole plate, knows the held-out nodes (a measuring table
+#: 25 × 25 read once: 1.400 µm held out with the λ kept, 1.418 refitted, 1.411 for poly 1,
+#: whose true error is the lower, 0.24 against 0.28).
 THIN_PLATE_REFIT_NODES = 300
 
 

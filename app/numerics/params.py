@@ -18,7 +18,8 @@ Method = Literal["poly", "interp", "combined", "radial", "auto"]
 Basis = Literal["monomial", "chebyshev", "legendre", "orthogonal"]
 ResidualValues = Literal["nodes", "lsq"]
 CombinedBase = Literal["poly", "radial"]
-ResidualInterpolant = Literal["bilinear", "spline", "tps"]
+ResidualInterpolant = Literal["bilinear", "spline", "tps", "tps-smooth"]
+RESIDUAL_INTERPOLANTS = ("bilinear", "spline", "tps", "tps-smooth")
 InverseMode = Literal["fit", "exact"]
 Extrapolation = Literal["flag", "nan", "error"]
 
@@ -53,7 +54,8 @@ class FitParams:
     #: The combined method's stage 1 (``poly`` of ``degree``, or ``radial``) and its
     #: residual map (``bilinear`` every ``residual_step`` nodes as in the 1986 method,
     #: or ``spline``: a smoothing spline at every node, smoothing chosen by the unbiased
-    #: risk estimate with the repetitions' noise, or by GCV on a plate read once).
+    #: risk estimate with the repetitions' noise, or by GCV on a plate read once; ``tps``
+    #: the interpolating thin-plate spline, ``tps-smooth`` the smoothing one, λ chosen so).
     combined_base: CombinedBase = "poly"
     residual_interpolant: ResidualInterpolant = "bilinear"
     #: Misplaced crosses: ``reject`` (left out of the fit and listed), ``flag`` (listed,
@@ -108,18 +110,16 @@ class FitParams:
                 "max_outlier_fraction",
             )
         _check_choice("combined_base", self.combined_base, ("poly", "radial"))
-        _check_choice(
-            "residual_interpolant", self.residual_interpolant, ("bilinear", "spline", "tps")
-        )
+        _check_choice("residual_interpolant", self.residual_interpolant, RESIDUAL_INTERPOLANTS)
         if (
             self.method == "combined"
-            and self.residual_interpolant in ("spline", "tps")
+            and self.residual_interpolant != "bilinear"
             and self.residual_step != 1
         ):
             what = (
-                "the spline takes every node and chooses its own smoothing"
-                if self.residual_interpolant == "spline"
-                else "the thin-plate spline passes through every node"
+                "the thin-plate spline passes through every node"
+                if self.residual_interpolant == "tps"
+                else "the spline takes every node and chooses its own smoothing"
             )
             raise ParameterError(
                 f"residual_step must be 1 with residual_interpolant "

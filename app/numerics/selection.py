@@ -87,15 +87,17 @@ TIE_RULE = (
 def default_candidates() -> list[dict[str, Any]]:
     """poly 1–7; radial 1–4 terms with and without tangential terms; combined on
     polynomials of degree 2–4 and on the radial model, each with a bilinear and a
-    spline residual, and on poly 3 and the radial model with the thin-plate map
-    (refused on plates above its node limit: the row says so); interpolation."""
+    spline residual, and on poly 3 and the radial model with the interpolating and the
+    smoothing thin-plate map (refused on plates above its node limit: the row says so);
+    interpolation."""
     combined = [
         {"method": "combined", "combined_base": base, "degree": d, "residual_interpolant": ri}
         for base, d in (("poly", 2), ("poly", 3), ("poly", 4), ("radial", 3))
         for ri in ("spline", "bilinear")
     ] + [
-        {"method": "combined", "combined_base": base, "degree": 3, "residual_interpolant": "tps"}
-        for base in ("poly", "radial")
+        {"method": "combined", "combined_base": base, "degree": d, "residual_interpolant": ri}
+        for ri, degrees in (("tps", (3,)), ("tps-smooth", (1, 3)))
+        for base, d in [("poly", d) for d in degrees] + [("radial", 3)]
     ]
     for c in combined:
         if c["combined_base"] == "radial":
@@ -123,7 +125,7 @@ def complexity(p: FitParams, n_nodes: int) -> int:
         base = radial if p.combined_base == "radial" else 2 * n_terms(p.degree)
         # A spline smooths (fewer effective parameters than values); a table or the
         # interpolating thin-plate spline does not.
-        table = n_nodes if p.residual_interpolant == "spline" else 2 * n_nodes
+        table = n_nodes if p.residual_interpolant in ("spline", "tps-smooth") else 2 * n_nodes
         return base + table // (p.residual_step**2)
     # A table of the raw readings: the same cells as a residual table through every node
     # (k = 1), which a held-out node cannot tell it from, but cutting the whole map's
@@ -146,6 +148,8 @@ def label(p: FitParams) -> str:
             return f"combined {base} + spline"
         if p.residual_interpolant == "tps":
             return f"combined {base} + thin-plate"
+        if p.residual_interpolant == "tps-smooth":
+            return f"combined {base} + smoothing thin-plate"
         return f"combined {base} (k={p.residual_step}, {p.residual_values})"
     return f"poly degree {p.degree}"
 
@@ -236,8 +240,14 @@ def _selection(
     resolved = [params.replace(**cand) for cand in cands]  # validates every field
     rows_out, cvs = [], []
     for i, p in enumerate(resolved):
-        if candidates is None and p.residual_interpolant == "tps" and n > AUTO_THIN_PLATE_NODES:
-            row, cv = _not_evaluated(p, _THIN_PLATE_SKIPPED.format(AUTO_THIN_PLATE_NODES, n)), None
+        limit = AUTO_THIN_PLATE_NODES.get(p.residual_interpolant)
+        if candidates is None and p.method == "combined" and limit is not None and n > limit:
+            kind = (
+                "a smoothing thin-plate"
+                if p.residual_interpolant == "tps-smooth"
+                else "a thin-plate"
+            )
+            row, cv = _not_evaluated(p, _THIN_PLATE_SKIPPED.format(kind, limit, n)), None
         else:
             row, cv = _evaluate(p, data)
         rows_out.append({**row, "index": i, "complexity": complexity(p, n)})
@@ -303,7 +313,9 @@ TieBreak = Callable[[list[int]], int]
 
 
 def _simplest(rows: list[dict[str, Any]], among: list[int]) -> int:
-    return min(among, key=lambda i: (rows[i]["complexity"], i))
+    """The fewest fitted parameters; between equals (two smoothing maps of a base) the
+    lower held-out node error, then the order listed."""
+    return min(among, key=lambda i: (rows[i]["complexity"], rows[i]["cv"]["forward"]["s_R"], i))
 
 
 def _is_node_table(row: dict[str, Any]) -> bool:
@@ -466,10 +478,12 @@ def _finite_cv(row: dict[str, Any]) -> bool:
 
 #: auto's default candidates take the thin-plate maps only on plates of at most this
 #: many nodes: their dense solves cost ~2 s of a 975-node selection otherwise 1.7 s
-#: long, and the plates where a thin-plate map wins are coarse (9 × 9 read once).
-AUTO_THIN_PLATE_NODES = 700
+#: long, and the plates where a thin-plate map wins are coarse (9 × 9 read once). A
+#: smoothing map's folds are refitted, λ and all (:data:`.crossval.THIN_PLATE_REFIT_NODES`):
+#: 0.2 s a fit at 625 nodes, 9.7 s for the selection.
+AUTO_THIN_PLATE_NODES = {"tps": 700, "tps-smooth": 300}
 _THIN_PLATE_SKIPPED = (
-    "not evaluated: auto takes a thin-plate map on plates of at most {} nodes (its dense "
+    "not evaluated: auto takes {} map on plates of at most {} nodes (its dense "
     "solves), this one has {}; ask for it among the candidates of POST /selection"
 )
 

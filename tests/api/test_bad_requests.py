@@ -247,7 +247,7 @@ CASES: list[tuple[str, str, str, Any, str, int, str]] = [
         lambda w: {"json": {"grid_id": w.grid, "params": {"residual_interpolant": "rbf"}}},
         "operator",
         422,
-        "residual_interpolant must be one of 'bilinear', 'spline', 'tps', got 'rbf'",
+        "residual_interpolant must be one of 'bilinear', 'spline', 'tps', 'tps-smooth', got 'rbf'",
     ),
     (
         "unknown fit parameter",

@@ -48,6 +48,7 @@ CASES: list[dict[str, Any]] = [
     {"method": "combined", "degree": 2, "residual_step": 3},
     {"method": "combined", "degree": 3, "residual_values": "nodes", "basis": "chebyshev"},
     {"method": "combined", "degree": 3, "residual_interpolant": "tps"},
+    {"method": "combined", "degree": 1, "residual_interpolant": "tps-smooth"},
 ]
 
 
@@ -78,6 +79,7 @@ LENS_CASES: list[dict[str, Any]] = [
     {"method": "combined", "combined_base": "radial", "residual_interpolant": "spline"},
     {"method": "combined", "degree": 3, "residual_interpolant": "tps"},
     {"method": "combined", "combined_base": "radial", "residual_interpolant": "tps"},
+    {"method": "combined", "combined_base": "radial", "residual_interpolant": "tps-smooth"},
 ]
 
 

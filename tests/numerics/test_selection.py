@@ -92,6 +92,9 @@ def test_table_reports_every_figure_and_the_best(bump_device) -> None:
     assert "radial 3 terms + tangential" in labels
     assert "combined radial 3+t + spline" in labels and "combined degree 3 + spline" in labels
     for row in table["candidates"]:
+        if row["params"].get("residual_interpolant") == "tps-smooth":  # 441 nodes > 300
+            assert row["error"].startswith("not evaluated: auto takes a smoothing thin-plate")
+            continue
         if row["error"] is not None:
             # a scanner's distortion has no radial centre: the lens model may refuse it
             assert row["params"]["method"] == "radial" or row["params"]["combined_base"] == "radial"
@@ -211,7 +214,8 @@ def test_on_a_repeated_plate_the_repetitions_break_ties() -> None:
     tell a lens model from a residual map that follows the ripples (tied), held-out
     repetitions can — and they also judge each tied residual map's alternative (here
     the spline beside the bilinear table, which node folds rank worse, 2.58 against
-    2.47 µm, as both fill a two-step gap); read once, the simplest tied candidate wins."""
+    2.47 µm, as both fill a two-step gap), and choose the smoothing thin-plate map;
+    read once, the simplest tied candidate wins."""
     plate = Plate(9, 9, 20.0, 20.0)
     device = SimulatedDevice.film_scanner(plate)
     xy = points_on_plate(plate, 20_000, seed=2)
@@ -223,7 +227,7 @@ def test_on_a_repeated_plate_the_repetitions_break_ties() -> None:
         rows = result.report["selection"]["candidates"]
         tied = [r for r in rows if r["tied_with_best"]]
         assert len(tied) > 1
-        assert all(("repetition_check" in r) == (reps > 1) for r in tied)
+        assert any("repetition_check" in r for r in rows) == (reps > 1)
         err = np.hypot(*(result.model.forward(uv).points - xy).T) * 1e3
         errors[reps] = (result.params, float(np.sqrt(np.mean(err**2))))
         if reps == 1:
@@ -234,19 +238,16 @@ def test_on_a_repeated_plate_the_repetitions_break_ties() -> None:
             for r in rows
             if "map_alternative_of" in r.get("repetition_check", {})
         }
-        assert alternatives == {
-            "combined degree 3 + spline": "combined degree 3 (k=1, lsq)",
-            "combined radial 3+t + spline": "combined radial 3+t (k=1, lsq)",
-            "combined radial 3+t + thin-plate": "combined radial 3+t (k=1, lsq)",
-        }
+        assert alternatives == {"combined degree 3 + spline": "combined degree 3 (k=1, lsq)"}
         assert set(alternatives.values()) <= tied_labels
-        # tied ones beyond the 8 checked (the lowest held out) are checked as alternatives
-        checked = [r for r in tied if "map_alternative_of" not in r.get("repetition_check", {})]
-        assert len(checked) == min(len(tied), 8)
-        assert tied_labels & set(alternatives) == {"combined radial 3+t + thin-plate"}
+        # the 8 tied candidates of lowest held-out error are checked, the others not
+        checked = [r for r in tied if "repetition_check" in r]
+        assert len(checked) == 8 < len(tied)
+        worst_checked = max(r["cv"]["forward"]["s_R"] for r in checked)
+        assert all(r["cv"]["forward"]["s_R"] >= worst_checked for r in tied if r not in checked)
     chosen, err5 = errors[5]
-    assert (chosen.method, chosen.residual_interpolant) == ("combined", "spline")
-    assert err5 < 0.9  # measured 0.82 µm (1.06 with the tied bilinear table)
+    assert (chosen.method, chosen.residual_interpolant) == ("combined", "tps-smooth")
+    assert err5 < 0.8  # measured 0.76 µm (0.82 with the spline, 1.06 the bilinear table)
     assert errors[1][0].method == "radial" and errors[1][1] > 2.0  # the simplest: 2.4 µm
 
 

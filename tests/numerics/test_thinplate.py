@@ -1,4 +1,5 @@
-"""The thin-plate residual map: the interpolating spline, its patches, the combined fit."""
+"""The thin-plate residual map: the interpolating and the smoothing spline, its patches, the
+combined fit."""
 
 import numpy as np
 import pytest
@@ -180,3 +181,174 @@ def test_auto_takes_thin_plate_maps_on_coarser_plates_only() -> None:
         "POST /selection"
         for r in skipped
     )
+    smoothing = [r for r in rows if r["params"].get("residual_interpolant") == "tps-smooth"]
+    assert [r["label"] for r in smoothing] == [
+        "combined degree 1 + smoothing thin-plate",
+        "combined degree 3 + smoothing thin-plate",
+        "combined radial 3+t + smoothing thin-plate",
+    ]
+    assert all(
+        r["error"] == "not evaluated: auto takes a smoothing thin-plate map on plates of at "
+        "most 300 nodes (its dense solves), this one has 729; ask for it among the "
+        "candidates of POST /selection"
+        for r in smoothing
+    )
+
+
+def test_a_smoothing_maps_folds_are_refitted() -> None:
+    """Its λ chosen on the whole plate knows the held-out nodes: every fold chooses its
+    own, whatever the plate's size."""
+    from app.numerics import crossval
+
+    plate = Plate(17, 21, 8.0, 8.0)  # 357 nodes, above the interpolating map's limit
+    sim = simulate_plate(plate, SimulatedDevice.measuring_table(plate), repetitions=1, seed=3)
+    data = NodeData.of_measurement(sim.measurement)
+    cv = crossval.cross_validate(
+        data, FitParams(method="combined", residual_interpolant="tps-smooth")
+    )
+    assert cv.method == "refit"
+
+
+# ------------------------------------------------------------ the smoothing thin-plate spline
+
+
+def _hat(sites: np.ndarray, lam: float) -> np.ndarray:
+    """The smoother matrix A (ŷ = A y) of the smoothing spline, by dense solves of the
+    system for every unit vector: the brute force that the eigenvalue sums must equal."""
+    k = sites.shape[0]
+    system = thinplate._system(sites, lam)
+    rhs = np.zeros((k + 3, k))
+    rhs[:k] = np.eye(k)
+    sol = np.linalg.solve(system, rhs)
+    return thinplate._phi(sites, sites) @ sol[:k] + np.column_stack([np.ones(k), sites]) @ sol[k:]
+
+
+def _noisy(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    centre, scale = thinplate._frame(LATTICE)
+    sites = (NODES - centre) / scale
+    return sites, _field(NODES) + rng.normal(0.0, 0.2, NODES.shape)
+
+
+@pytest.mark.parametrize("noise", [None, np.array([0.04, 0.04])])
+def test_the_smoothing_is_the_brute_force_minimum_of_its_rule(noise) -> None:
+    """GCV (noise unknown) or the unbiased risk estimate (noise known), computed from the
+    explicit smoother matrix at every λ tried: the λ chosen is its minimum, and the score
+    and effective degrees of freedom recorded are its values there."""
+    sites, values = _noisy(6)
+    chosen = thinplate.choose_smoothing(sites, values, noise)
+    k = sites.shape[0]
+    rel = thinplate.RELATIVE_LAMBDAS
+    q = np.linalg.qr(np.column_stack([np.ones(k), sites]), mode="complete")[0][:, 3:]
+    top = np.linalg.eigvalsh(q.T @ thinplate._phi(sites, sites) @ q).max()
+    for o, name in enumerate(("x", "y")):
+        scores, edfs = [], []
+        for lam in rel * top:
+            A = _hat(sites, lam)
+            rss = float(np.sum((values[:, o] - A @ values[:, o]) ** 2))
+            edf = float(np.trace(A))
+            if noise is None:
+                scores.append(k * rss / (k - edf) ** 2)
+            else:
+                scores.append(rss / k - noise[o] + 2 * noise[o] * edf / k)
+            edfs.append(edf)
+        i = int(np.argmin(scores))
+        got = chosen[name]
+        assert got["rule"] == ("gcv" if noise is None else "risk")
+        assert_allclose(got["lambda"], rel[i] * top, rtol=1e-12)
+        assert_allclose(got[got["rule"]], scores[i], rtol=1e-6)
+        assert_allclose(got["edf"], edfs[i], rtol=1e-6)
+        assert 3.0 < got["edf"] < k - 1.0  # neither the affine part nor interpolation
+
+
+def test_the_smoothing_table_is_scipys_smoothing_spline() -> None:
+    """At the nodes the table holds scipy's thin-plate RBF with ``smoothing`` the λ it
+    records (in the plate's centred, scaled frame): an independent solve."""
+    sites, values = _noisy(7)
+    table = tps_table(LATTICE, NODES, values, smooth=True)
+    info = table.smoothing
+    assert info["interpolant"] == "thin-plate smoothing spline"
+    assert info["nodes"] == NODES.shape[0]
+    for o, name in enumerate(("x", "y")):
+        rbf = RBFInterpolator(
+            sites, values[:, o], kernel="thin_plate_spline", smoothing=info[name]["lambda"]
+        )
+        assert_allclose(_table_at(table, NODES)[:, o], rbf(sites), rtol=0, atol=1e-10)
+    # and it smooths: the noise (0.2) is mostly gone, the field (size 1) stays
+    assert np.sqrt(np.mean((_table_at(table, NODES) - _field(NODES)) ** 2)) < 0.1
+
+
+@pytest.mark.parametrize("repetitions", [1, 4])
+def test_the_combined_fit_with_a_smoothing_thin_plate_map(repetitions: int) -> None:
+    """A smooth distortion read with 1 µm noise: the smoothing map's true error well
+    below the interpolating map's (which carries every node's noise), its λ by GCV (or
+    the spectrum's noise) read once and by the risk estimate with the repetitions' noise;
+    exported and read back
+    bit for bit; its exact inverse inverts its forward map."""
+    plate = Plate(13, 13, 10.0, 10.0)
+    device = SimulatedDevice.measuring_table(plate)  # 0.85 / 0.36 µm read once, 0.43 / 0.23
+    sim = simulate_plate(plate, device, repetitions=repetitions, noise_um=1.0, seed=9)
+    data = NodeData.of_measurement(sim.measurement)
+    xy = points_on_plate(plate, 4000, seed=10)
+    uv = device.distort(xy)
+    errors = {}
+    for interpolant in ("tps", "tps-smooth"):
+        model = fit_model(data, FitParams(method="combined", residual_interpolant=interpolant))
+        assert model.interpolant == interpolant
+        errors[interpolant] = np.sqrt(np.mean((model.forward(uv).points - xy) ** 2)) * 1e3
+    assert errors["tps-smooth"] < 0.6 * errors["tps"]
+    for table in (model.forward_table, model.inverse_table):
+        for name in ("x", "y"):
+            info = table.smoothing[name]
+            if repetitions > 1:
+                assert (info["rule"], info["noise_from"]) == ("risk", "repetitions")
+            else:  # GCV, or the risk estimate with the noise the spectrum shows
+                assert info["rule"] == "gcv" or info["noise_from"] == "spectrum"
+    again = load_model(dump_model(model))
+    assert again.interpolant == "tps-smooth"
+    assert_allclose(again.forward(uv).points, model.forward(uv).points, rtol=0, atol=0)
+    exact = fit_model(
+        data, FitParams(method="combined", residual_interpolant="tps-smooth", inverse="exact")
+    )
+    assert_allclose(exact.forward(exact.inverse(xy).points).points, xy, rtol=0, atol=1e-9)
+
+
+def test_a_smoothing_map_takes_every_node() -> None:
+    with pytest.raises(ParameterError) as err:
+        FitParams(method="combined", residual_interpolant="tps-smooth", residual_step=3)
+    assert err.value.field == "residual_step"
+    assert err.value.message == (
+        "residual_step must be 1 with residual_interpolant 'tps-smooth' (the spline takes "
+        "every node and chooses its own smoothing), got 3"
+    )
+
+
+def test_a_spectrum_showing_less_noise_than_gcv_implies_decides() -> None:
+    """Read once, GCV's λ implies a noise RSS / tr(I − A); a lower figure read off the
+    residuals' spectrum replaces it (the risk estimate with that noise, less smoothing),
+    a higher one leaves GCV's choice."""
+    sites, values = _noisy(11)
+    gcv = thinplate.choose_smoothing(sites, values)
+    low = thinplate.choose_smoothing(sites, values, spectral_var=(0.01, 1.0))
+    assert low["x"]["rule"] == "risk" and low["x"]["noise_from"] == "spectrum"
+    assert low["x"]["noise_var"] == 0.01
+    assert low["x"]["lambda"] < gcv["x"]["lambda"]
+    risk = thinplate.choose_smoothing(sites, values, np.array([0.01, 0.01]))
+    assert low["x"]["lambda"] == risk["x"]["lambda"]
+    assert risk["x"]["noise_from"] == "repetitions"
+    assert low["y"] == gcv["y"]  # 1.0 is above the 0.04 GCV implies
+
+
+def test_a_film_scanner_read_once_keeps_its_ripples() -> None:
+    """Ripples 2.5 steps long read once on 25 × 25 nodes: the spectrum's noise keeps
+    them where GCV alone smoothed them away (1.82 µm true error; 1.27 with it)."""
+    plate = Plate(25, 25, 8.0, 8.0)
+    device = SimulatedDevice.film_scanner(plate)
+    sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=26)
+    data = NodeData.of_measurement(sim.measurement)
+    params = FitParams(method="combined", degree=3, residual_interpolant="tps-smooth")
+    model = fit_model(data, params)
+    assert model.forward_table.smoothing["x"]["noise_from"] == "spectrum"
+    xy = points_on_plate(plate, 4000, seed=12)
+    error = np.sqrt(np.mean(np.sum((model.forward(device.distort(xy)).points - xy) ** 2, 1)))
+    assert error * 1e3 < 1.4

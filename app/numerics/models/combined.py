@@ -43,9 +43,11 @@ from .residual import (
     build_residual_table,
     contraction_bound,
     curvature_bound,
+    grid_smoother,
+    harmonic_fill,
     spline_table,
 )
-from .thinplate import TPS_LABEL, tps_table
+from .thinplate import SMOOTH_TPS_LABEL, TPS_LABEL, tps_table
 
 BaseMap = Poly2D | RadialMap
 ResidualMap = ResidualTable | PatchTable
@@ -154,7 +156,8 @@ class CombinedModel(CalibrationModel):
         table = self.forward_table
         if isinstance(table, ResidualTable):
             return "bilinear"
-        return "tps" if (table.smoothing or {}).get("interpolant") == TPS_LABEL else "spline"
+        kind = str((table.smoothing or {}).get("interpolant"))
+        return {TPS_LABEL: "tps", SMOOTH_TPS_LABEL: "tps-smooth"}.get(kind, "spline")
 
     @property
     def _dom_tol(self) -> float:
@@ -261,7 +264,7 @@ class CombinedModel(CalibrationModel):
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CombinedModel:
         table: type[ResidualTable] | type[PatchTable] = (
-            PatchTable if d.get("residual_interpolant") in ("spline", "tps") else ResidualTable
+            ResidualTable if d.get("residual_interpolant", "bilinear") == "bilinear" else PatchTable
         )
         return cls(
             Lattice.from_dict(d["lattice"]),
@@ -312,6 +315,18 @@ def _residual_noise(
     return np.asarray((jac**2) @ data.noise, dtype=np.float64), np.asarray(data.noise)
 
 
+def _spectral_noise(residuals: FloatArray, valid: BoolArray) -> tuple[float | None, float | None]:
+    """The residuals' white-noise variance per output read off their spectrum on the
+    lattice (:meth:`.residual.GridSmoother.spectral_noise`; None on small plates)."""
+    smoother = grid_smoother(*valid.shape)
+    out = []
+    for o in range(2):
+        y = residuals[..., o]
+        filled = y if valid.all() else harmonic_fill(y, valid)
+        out.append(smoother.spectral_noise(filled, valid))
+    return out[0], out[1]
+
+
 def fit_combined(
     data: NodeData,
     degree: int,
@@ -337,11 +352,24 @@ def fit_combined(
     ires[valid] = U - inv(X)
     ftab: ResidualMap
     itab: ResidualMap
-    on_base = interpolant in ("spline", "tps")
-    if interpolant == "tps":
+    on_base = interpolant != "bilinear"
+    if interpolant in ("tps", "tps-smooth"):
         # the forward map through the base images, where x = b + S(b) reads it
-        ftab = tps_table(data.lattice, images, fres[valid])
-        itab = tps_table(data.lattice, X, ires[valid])
+        smooth = interpolant == "tps-smooth"
+        fnoise, inoise = _residual_noise(data, fwd, U) if smooth else (None, None)
+        ftab, itab = (
+            tps_table(
+                data.lattice,
+                sites,
+                res[valid],
+                smooth=smooth,
+                noise_var=noise,
+                spectral_var=_spectral_noise(res, valid)
+                if smooth and noise is None
+                else (None, None),
+            )
+            for sites, res, noise in ((images, fres, fnoise), (X, ires, inoise))
+        )
     elif on_base:
         fnoise, inoise = _residual_noise(data, fwd, U)
         ftab = spline_table(data.lattice, valid, fres, fnoise, on_base_image=True)

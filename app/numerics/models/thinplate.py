@@ -1,4 +1,4 @@
-"""The interpolating thin-plate spline as a residual map, tabulated as bicubic patches.
+"""The thin-plate spline as a residual map, tabulated as bicubic patches.
 
 A thin-plate spline through scattered residuals z_j at sites p_j minimises the bending
 energy ∫ z_xx² + 2 z_xy² + z_yy² among all interpolants: isotropic, with no preferred
@@ -9,10 +9,22 @@ with its slopes and cross derivative, at every lattice node and stored as the bi
 Hermite patches of a :class:`.residual.PatchTable`: the same table, kernels and exported
 format as the smoothing spline's, so a transform costs what a spline map costs.
 
+The smoothing thin-plate spline (``tps-smooth``) minimises Σ (z_j − s(p_j))² plus λ
+times that energy: it solves [[Φ + λI, P], [Pᵀ, 0]] (scipy's ``RBFInterpolator`` with
+``smoothing=λ``), λ per output by the unbiased risk estimate where the repetitions give
+the residuals' noise, by generalised cross-validation otherwise, both over the
+eigenvalues of Φ on the complement of the affine part (Wahba's form, one symmetric
+eigendecomposition for every λ). On a plate read once whose distortion varies over a
+few steps the interpolating spline carries every node's noise (17 × 17 nodes, 1 µm:
+1.09 µm true error against 0.76 smoothed).
+
 Its solve is dense, (n + 3)², so plates of more than :data:`MAX_NODES` nodes are refused.
 """
 
 from __future__ import annotations
+
+import contextlib
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +40,10 @@ MAX_NODES = 1200
 
 #: How a thin-plate table is marked in its ``smoothing`` record (and so in the export).
 TPS_LABEL = "thin-plate spline"
+SMOOTH_TPS_LABEL = "thin-plate smoothing spline"
+#: Smoothing parameters tried, relative to the largest eigenvalue of the bending
+#: system: from practically interpolating to practically the affine part alone.
+RELATIVE_LAMBDAS = np.logspace(-12.0, 2.0, 57)
 
 #: The 1-D cubic Hermite basis: coefficients of s⁰…s³ from (f(0), f(1), f′(0), f′(1)).
 _HERMITE = np.array(
@@ -75,29 +91,95 @@ def _derivative_terms(
     return 0.5 * r2 * log_r2, dx * slope, dy * slope, 2.0 * dx * dy / r2
 
 
-def _system(sites: FloatArray) -> FloatArray:
-    """The interpolation system [[Φ, P], [Pᵀ, 0]], P = [1, x, y]: (k + 3)²."""
+def _system(sites: FloatArray, lam: float = 0.0) -> FloatArray:
+    """The system [[Φ + λI, P], [Pᵀ, 0]], P = [1, x, y]: (k + 3)²; λ = 0 interpolates."""
     k = sites.shape[0]
     system = np.zeros((k + 3, k + 3))
     system[:k, :k] = _phi(sites, sites)
+    system[np.arange(k), np.arange(k)] += lam
     system[:k, k] = system[k, :k] = 1.0
     system[:k, k + 1 :] = sites
     system[k + 1 :, :k] = sites.T
     return system
 
 
-def _solve(sites: FloatArray, values: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Weights (k, 2) and the affine part (3, 2) of the interpolating spline."""
+def _solve(
+    sites: FloatArray, values: FloatArray, lambdas: tuple[float, ...] = (0.0, 0.0)
+) -> tuple[FloatArray, FloatArray]:
+    """Weights (k, 2) and the affine part (3, 2) of the spline with smoothing λ per
+    output (0: interpolating; one solve where both are equal)."""
     k = sites.shape[0]
     rhs = np.zeros((k + 3, values.shape[1]))
     rhs[:k] = values
-    try:
-        sol = np.asarray(np.linalg.solve(_system(sites), rhs), dtype=np.float64)
-    except np.linalg.LinAlgError:
-        sol = np.full_like(rhs, np.nan)
+    sol = np.full_like(rhs, np.nan)
+    for lam in sorted(set(lambdas)):
+        outputs = [o for o, x in enumerate(lambdas) if x == lam]
+        with contextlib.suppress(np.linalg.LinAlgError):  # NaN: refused below
+            sol[:, outputs] = np.linalg.solve(_system(sites, lam), rhs[:, outputs])
     if not np.isfinite(sol).all():
         raise _degenerate(k)
     return sol[:k], sol[k:]
+
+
+def choose_smoothing(
+    sites: FloatArray,
+    values: FloatArray,
+    noise_var: FloatArray | None = None,
+    spectral_var: tuple[float | None, float | None] = (None, None),
+) -> dict[str, dict[str, Any]]:
+    """λ per output of the smoothing spline through ``values`` (k, 2) at ``sites`` (k, 2,
+    the spline's own coordinates), and how it was chosen.
+
+    With Q₂ an orthonormal basis of the vectors orthogonal to P and Q₂ᵀΦQ₂ = V D Vᵀ, the
+    residuals of the smoothing spline are y − ŷ = Q₂V diag(λ/(d + λ)) VᵀQ₂ᵀ y, so every
+    λ's residual sum and trace of I − A cost a sum over the k − 3 eigenvalues. With the
+    noise variance σ² known (``noise_var``, (2,)) λ minimises the unbiased risk estimate
+    RSS/k − σ² + 2σ² tr A / k; otherwise GCV k·RSS / tr(I − A)² (whose limit as λ → 0
+    stays finite: the smallest λ tried is practically the interpolating spline) — unless
+    ``spectral_var``, the noise variance per output read off the residuals' spectrum on
+    the lattice (:meth:`.residual.GridSmoother.spectral_noise`, a plate read once), is
+    below the RSS / tr(I − A) GCV's λ implies: GCV took a rough distortion for noise
+    (ripples 2.5 steps long on a film scanner, 25 × 25 read once: 1.82 µm true error
+    against 1.27), and the risk estimate with the spectrum's noise decides, as for the
+    smoothing spline."""
+    k = sites.shape[0]
+    P = np.column_stack([np.ones(k), sites])
+    q, _ = np.linalg.qr(P, mode="complete")
+    q2 = q[:, 3:]
+    d, V = np.linalg.eigh(q2.T @ _phi(sites, sites) @ q2)
+    d = np.clip(d, 0.0, None)
+    z2 = (V.T @ (q2.T @ values)) ** 2  # (k − 3, 2)
+    lambdas = RELATIVE_LAMBDAS * (float(d.max()) if d.size and d.max() > 0 else 1.0)
+    shrink = lambdas[:, None] / (d[None, :] + lambdas[:, None])  # (λ, k − 3)
+    rss = (shrink**2) @ z2  # (λ, 2)
+    trace = shrink.sum(axis=1)  # tr(I − A)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gcv = np.where(trace[:, None] > 0, k * rss / trace[:, None] ** 2, np.inf)
+    out = {}
+    for o, name in enumerate(("x", "y")):
+        i = int(np.argmin(gcv[:, o]))
+        chosen: dict[str, Any] = {
+            "lambda": float(lambdas[i]),
+            "rule": "gcv",
+            "gcv": float(gcv[i, o]),
+        }
+        var, source, read_off = None, "repetitions", spectral_var[o]
+        if noise_var is not None and noise_var[o] > 0:
+            var = float(noise_var[o])
+        elif read_off is not None and read_off < rss[i, o] / trace[i]:
+            var, source = float(read_off), "spectrum"
+        if var is not None:
+            risk = rss[:, o] / k - var + 2.0 * var * (k - trace) / k
+            i = int(np.argmin(risk))
+            chosen = {
+                "lambda": float(lambdas[i]),
+                "rule": "risk",
+                "risk": float(risk[i]),
+                "noise_var": var,
+                "noise_from": source,
+            }
+        out[name] = {**chosen, "edf": float(k - trace[i])}
+    return out
 
 
 def _degenerate(k: int) -> EstimationError:
@@ -110,10 +192,11 @@ def _degenerate(k: int) -> EstimationError:
 def held_out(
     lattice: Lattice, sites: FloatArray, values: FloatArray, folds: NDArray[np.int64]
 ) -> FloatArray:
-    """(k, 2) residuals of ``values`` at each fold's ``sites`` predicted by the spline
-    through the other folds, in closed form: with B the inverse of the interpolation
-    system and y the values padded by the affine rows' zeros, a fold F's residuals are
-    (B_FF)⁻¹ (B y)_F (Rippa's leave-one-out, by blocks) — one inverse for all folds."""
+    """(k, 2) residuals of ``values`` at each fold's ``sites`` predicted by the
+    interpolating spline through the other folds, in closed form: with B the inverse of
+    the interpolation system and y the values padded by the affine rows' zeros, a fold
+    F's residuals are (B_FF)⁻¹ (B y)_F (Rippa's leave-one-out, by blocks) — one inverse
+    for all folds."""
     check_size(sites.shape[0])
     centre, scale = _frame(lattice)
     k = sites.shape[0]
@@ -143,18 +226,35 @@ def _frame(lattice: Lattice) -> tuple[FloatArray, float]:
     return 0.5 * (lo + hi), 0.5 * float((hi - lo).max()) or 1.0
 
 
-def tps_table(lattice: Lattice, sites: FloatArray, values: FloatArray) -> PatchTable:
-    """The interpolating thin-plate spline through ``values`` (k, 2) at ``sites`` (k, 2),
-    ideal-plane mm, as bicubic Hermite patches on ``lattice`` (every node: measured or
-    not, the spline fills the holes) from its values, slopes and cross derivatives there.
+def tps_table(
+    lattice: Lattice,
+    sites: FloatArray,
+    values: FloatArray,
+    *,
+    smooth: bool = False,
+    noise_var: FloatArray | None = None,
+    spectral_var: tuple[float | None, float | None] = (None, None),
+) -> PatchTable:
+    """The thin-plate spline through ``values`` (k, 2) at ``sites`` (k, 2), ideal-plane
+    mm — interpolating, or with ``smooth`` the smoothing spline (λ per output by
+    :func:`choose_smoothing`, ``noise_var`` the values' (2,) noise variance where known)
+    — as bicubic Hermite patches on ``lattice`` (every node: measured or not, the spline
+    fills the holes) from its values, slopes and cross derivatives there.
 
     The spline is solved on coordinates centred on the plate and scaled by its half span
-    (a thin-plate spline does not depend on either; its system's conditioning does)."""
+    (an interpolating spline does not depend on either; its system's conditioning does;
+    λ is relative to that frame)."""
     check_size(sites.shape[0])
     nodes = lattice.nodes()
     rows, cols = nodes.shape[:2]
     centre, scale = _frame(lattice)
-    weights, affine = _solve((sites - centre) / scale, values)
+    info: dict[str, Any] = {"interpolant": TPS_LABEL, "nodes": int(sites.shape[0])}
+    lambdas = (0.0, 0.0)
+    if smooth:
+        chosen = choose_smoothing((sites - centre) / scale, values, noise_var, spectral_var)
+        info = {"interpolant": SMOOTH_TPS_LABEL, "nodes": int(sites.shape[0]), **chosen}
+        lambdas = (chosen["x"]["lambda"], chosen["y"]["lambda"])
+    weights, affine = _solve((sites - centre) / scale, values, lambdas)
     at = (nodes.reshape(-1, 2) - centre) / scale
     phi, phi_x, phi_y, phi_xy = _derivative_terms(at, (sites - centre) / scale)
     f = phi @ weights + affine[0] + at @ affine[1:]
@@ -169,7 +269,7 @@ def tps_table(lattice: Lattice, sites: FloatArray, values: FloatArray) -> PatchT
         coarse_indices(cols, 1),
         coarse_indices(rows, 1),
         _hermite_patches(*grids),
-        {"interpolant": TPS_LABEL, "nodes": int(sites.shape[0])},
+        info,
     )
 
 

@@ -3,7 +3,8 @@
 The base is a polynomial (``"base": "poly"``, the 1986 method) or a Brown–Conrady
 map (``"radial"``); the residual maps are bilinear tables every k nodes
 (``"residual_interpolant": "bilinear"``) or bicubic patches (``"spline"``, and
-``"tps"``: the thin-plate spline tabulated as the same patches).
+``"tps"`` / ``"tps-smooth"``: the interpolating and the smoothing thin-plate spline
+tabulated as the same patches).
 Forward: x = B(u) + D(x), solved by fixed-point iteration from x = B(u), or — where
 ``"forward_table_at"`` is ``"base"`` (the service's splines) — x = b + S(b) with
 b = B(u). Inverse: u = B'(x) + E(x); exact inverse: Newton on B(u) = x − D(x) from
@@ -103,10 +104,12 @@ def build(d: dict[str, Any], solver: Solver) -> CombinedEvaluator:
         "bilinear": ResidualTable,
         "spline": PatchTable,
         "tps": PatchTable,
+        "tps-smooth": PatchTable,
     }
     if interpolant not in tables:
         raise ModelFormatError(
-            f"residual_interpolant must be 'bilinear', 'spline' or 'tps', got {interpolant!r}"
+            "residual_interpolant must be 'bilinear', 'spline', 'tps' or 'tps-smooth', "
+            f"got {interpolant!r}"
         )
     table = tables[interpolant]
     at = d.get("forward_table_at", "ideal")
