@@ -19,6 +19,8 @@ device. Per output coordinate c and plate node i,
   weighted design) and the radial model (of its Jacobian at the solution); for the
   refitted methods, the mean leverage the cross-validation implies
   (h̄ = 1 − Σ e_fit·e_cv / Σ e_cv², exact for a linear smoother; 1 for interpolation;
+  for a smoothing spline or thin-plate map the base's leverage plus the noise the
+  smoother keeps, diag(S Sᵀ);
   in σ_c² h_i of a map through every node, the mean share of a node's noise its
   interpolant carries between the nodes, :data:`BETWEEN_NOISE_SHARE`);
 - b_c(i)² the model error at node i, the larger of two views of the cross-validation:
@@ -111,6 +113,7 @@ from .models.residual import (
     harmonic_fill,
     interpolant_error2,
 )
+from .models.thinplate import kept_noise, passes_every_node
 from .params import FitParams
 from .plate import Measurement
 from .poly import Window, fit_poly, weighted_basis
@@ -386,21 +389,24 @@ def _residual_noise(
     return noise.with_part(own, dof, "the fit's residuals")
 
 
-def _spline_leverages(
+def _smoother_leverages(
     model: CalibrationModel, data: NodeData, params: FitParams
 ) -> tuple[FloatArray, FloatArray]:
-    """(n, 2) variance factors of a base map plus a smoothing-spline residual map,
-    forward and inverse: the base's leverage plus the spline's diag(S Sᵀ) at its λ (an
-    upper bound: the two share the bilinear part). A smoother keeps less of the noise
-    than its leverage says (S Sᵀ ≤ S), and the mean leverage a cross-validation implies
-    counts the error across its folds' gaps too."""
+    """(n, 2) variance factors of a base map plus a smoothing residual map, forward and
+    inverse: the base's leverage plus the noise the smoother keeps, diag(S Sᵀ) at its λ.
+    A smoother keeps less of the noise than its leverage says (S Sᵀ ≤ S), and the mean
+    leverage a cross-validation implies counts the error across its folds' gaps too (a
+    thin-plate map on a random field read once: 0.27 against 0.44, over-stated 1.7×).
+    The spline's diag(S Sᵀ) is an upper bound (it shares its bilinear part with the
+    base); the thin-plate map's is taken beyond its affine part, which the base fitted
+    (:func:`.models.thinplate.kept_noise`)."""
     assert isinstance(model, CombinedModel)
     U, X, w, rows, cols = data.flat()
-    smoother = grid_smoother(*data.shape)
+    thin_plate = params.residual_interpolant == "tps-smooth"
     out = []
-    for inputs, outputs, table, what in (
-        (U, X, model.forward_table, "combined forward radial"),
-        (X, U, model.inverse_table, "combined inverse radial"),
+    for inputs, outputs, sites, table, what in (
+        (U, X, model.forward_base(U), model.forward_table, "combined forward radial"),
+        (X, U, X, model.inverse_table, "combined inverse radial"),
     ):
         if params.combined_base == "radial":
             h = _radial_leverage(inputs, outputs, w, params, what)
@@ -409,8 +415,12 @@ def _spline_leverages(
         smoothing = getattr(table, "smoothing", None) or {}
         for c, name in enumerate(("x", "y")):
             lam = smoothing.get(name, {}).get("lambda")
-            if lam is not None:
-                h[:, c] += smoother.variance_factor(float(lam))[rows, cols]
+            if lam is None:
+                continue
+            if thin_plate:
+                h[:, c] += kept_noise(data.lattice, sites, float(lam))
+            else:
+                h[:, c] += grid_smoother(*data.shape).variance_factor(float(lam))[rows, cols]
         out.append(np.clip(h, 0.0, 1.0))
     return out[0], out[1]
 
@@ -432,8 +442,9 @@ def _leverages(
                 _radial_leverage(U, X, w, params, "radial forward"),
                 _radial_leverage(X, U, w, params, "radial inverse"),
             )
-        if params.method == "combined" and params.residual_interpolant == "spline":
-            return _spline_leverages(model, data, params)
+        smoothing = params.residual_interpolant in ("spline", "tps-smooth")
+        if params.method == "combined" and smoothing and not interpolates_every_node(model):
+            return _smoother_leverages(model, data, params)
     except CalibrationError:
         pass
     n = U.shape[0]
@@ -729,13 +740,20 @@ def _nested_radial(
 
 def interpolates_every_node(model: CalibrationModel) -> bool:
     """A map through every node: interp's table of the readings, or a combined model
-    whose residual maps are bilinear tables at every node (k = 1) or thin-plate splines."""
+    whose residual maps are bilinear tables at every node (k = 1) or thin-plate splines
+    through every node (interpolating, or smoothing with practically no smoothing)."""
     if isinstance(model, GridModel):
         return True
     if not isinstance(model, CombinedModel):
         return False
     table = model.forward_table
-    return model.interpolant == "tps" or (isinstance(table, ResidualTable) and table.step == 1)
+    if isinstance(table, ResidualTable):
+        return table.step == 1
+    return (
+        model.interpolant in ("tps", "tps-smooth")
+        and passes_every_node(table)
+        and passes_every_node(model.inverse_table)  # type: ignore[arg-type]
+    )
 
 
 #: Mean over the plate of Σ_j w_j(x)², w the cardinal weights of a map through every
@@ -749,7 +767,7 @@ def between_noise_share(model: CalibrationModel) -> float | None:
     """:data:`BETWEEN_NOISE_SHARE` of a map through every node; None for other models."""
     if not interpolates_every_node(model):
         return None
-    if isinstance(model, CombinedModel) and model.interpolant == "tps":
+    if isinstance(model, CombinedModel) and model.interpolant in ("tps", "tps-smooth"):
         return BETWEEN_NOISE_SHARE["tps"]
     return BETWEEN_NOISE_SHARE["bilinear"]
 

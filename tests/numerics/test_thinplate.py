@@ -352,3 +352,33 @@ def test_a_film_scanner_read_once_keeps_its_ripples() -> None:
     xy = points_on_plate(plate, 4000, seed=12)
     error = np.sqrt(np.mean(np.sum((model.forward(device.distort(xy)).points - xy) ** 2, 1)))
     assert error * 1e3 < 1.4
+
+
+def test_the_noise_a_smoothing_map_keeps_is_its_smoother_squared() -> None:
+    """diag(A Aᵀ) of the explicit smoother less the affine projection's leverage (what a
+    base under the spline fitted already); the whole noise beyond it when interpolating."""
+    sites, _ = _noisy(12)
+    k = sites.shape[0]
+    P = np.column_stack([np.ones(k), sites])
+    affine = np.sum(np.linalg.qr(P)[0] ** 2, axis=1)
+    for lam in (1e-4, 1e-2, 1.0):
+        A = _hat(sites, lam)
+        got = thinplate.kept_noise(LATTICE, NODES, lam)
+        assert_allclose(got, np.sum(A * A, axis=1) - affine, rtol=0, atol=1e-8)
+    assert_allclose(thinplate.kept_noise(LATTICE, NODES, 0.0), 1.0 - affine, atol=1e-12)
+
+
+def test_a_smoothing_map_that_kept_every_degree_of_freedom_passes_every_node() -> None:
+    sites, values = _noisy(13)
+    assert thinplate.passes_every_node(tps_table(LATTICE, NODES, values))
+    smooth = tps_table(LATTICE, NODES, values, smooth=True)
+    assert not thinplate.passes_every_node(smooth)
+    # noise-free: GCV takes the smallest λ, every degree of freedom kept
+    exact = tps_table(LATTICE, NODES, _field(NODES), smooth=True)
+    assert [exact.smoothing[o]["edf"] for o in ("x", "y")] == pytest.approx([117.0, 117.0])
+    assert thinplate.passes_every_node(exact)
+    # white noise alone: smoothed to its affine part (3 degrees of freedom)
+    noise = np.random.default_rng(1).normal(size=NODES.shape)
+    flat = tps_table(LATTICE, NODES, noise, smooth=True)
+    assert [flat.smoothing[o]["edf"] for o in ("x", "y")] == pytest.approx([3.0, 3.0], abs=0.1)
+    assert not thinplate.passes_every_node(flat)

@@ -24,6 +24,7 @@ Its solve is dense, (n + 3)², so plates of more than :data:`MAX_NODES` nodes ar
 from __future__ import annotations
 
 import contextlib
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -121,6 +122,35 @@ def _solve(
     return sol[:k], sol[k:]
 
 
+@dataclass(frozen=True)
+class _BendingBasis:
+    """The smoothing spline's eigenbasis at k sites: ``affine`` (k, 3) orthonormal, the
+    span of P = [1, x, y]; ``rough`` (k, k − 3) orthonormal, its complement rotated to
+    diagonalise Φ there, with eigenvalues ``bending`` (≥ 0). The smoother at λ is
+    A = affine affineᵀ + rough diag(d / (d + λ)) roughᵀ."""
+
+    affine: FloatArray
+    rough: FloatArray
+    bending: FloatArray
+
+
+def _bending_basis(sites: FloatArray) -> _BendingBasis:
+    k = sites.shape[0]
+    q, _ = np.linalg.qr(np.column_stack([np.ones(k), sites]), mode="complete")
+    d, V = np.linalg.eigh(q[:, 3:].T @ _phi(sites, sites) @ q[:, 3:])
+    return _BendingBasis(q[:, :3], q[:, 3:] @ V, np.clip(d, 0.0, None))
+
+
+def kept_noise(lattice: Lattice, sites: FloatArray, lam: float) -> FloatArray:
+    """(k,) the share of each site's white noise the smoothing spline at ``lam`` keeps
+    there beyond its affine part: diag(A Aᵀ) less the affine projection's leverage (a
+    base map under the spline has fitted that part already)."""
+    centre, scale = _frame(lattice)
+    basis = _bending_basis((sites - centre) / scale)
+    gain = basis.bending / (basis.bending + lam) if lam > 0 else np.ones_like(basis.bending)
+    return np.asarray((basis.rough**2) @ gain**2)
+
+
 def choose_smoothing(
     sites: FloatArray,
     values: FloatArray,
@@ -143,12 +173,9 @@ def choose_smoothing(
     against 1.27), and the risk estimate with the spectrum's noise decides, as for the
     smoothing spline."""
     k = sites.shape[0]
-    P = np.column_stack([np.ones(k), sites])
-    q, _ = np.linalg.qr(P, mode="complete")
-    q2 = q[:, 3:]
-    d, V = np.linalg.eigh(q2.T @ _phi(sites, sites) @ q2)
-    d = np.clip(d, 0.0, None)
-    z2 = (V.T @ (q2.T @ values)) ** 2  # (k − 3, 2)
+    basis = _bending_basis(sites)
+    z2 = (basis.rough.T @ values) ** 2  # (k − 3, 2)
+    d = basis.bending
     lambdas = RELATIVE_LAMBDAS * (float(d.max()) if d.size and d.max() > 0 else 1.0)
     shrink = lambdas[:, None] / (d[None, :] + lambdas[:, None])  # (λ, k − 3)
     rss = (shrink**2) @ z2  # (λ, 2)
@@ -224,6 +251,23 @@ def _frame(lattice: Lattice) -> tuple[FloatArray, float]:
     nodes = lattice.nodes().reshape(-1, 2)
     lo, hi = nodes.min(axis=0), nodes.max(axis=0)
     return 0.5 * (lo + hi), 0.5 * float((hi - lo).max()) or 1.0
+
+
+#: A smoothing spline whose effective degrees of freedom are within this of its node
+#: count passes through every node (GCV chose practically no smoothing).
+INTERPOLATING_EDF = 0.5
+
+
+def passes_every_node(table: PatchTable) -> bool:
+    """A thin-plate table through every node: the interpolating spline, or a smoothing
+    one whose λ left practically every degree of freedom (both outputs)."""
+    info = table.smoothing or {}
+    if info.get("interpolant") == TPS_LABEL:
+        return True
+    if info.get("interpolant") != SMOOTH_TPS_LABEL:
+        return False
+    nodes = float(info["nodes"])
+    return all(float(info[o]["edf"]) >= nodes - INTERPOLATING_EDF for o in ("x", "y"))
 
 
 def tps_table(
