@@ -93,6 +93,16 @@ OURS: dict[str, dict[str, Any]] = {
         "combined_base": "radial",
         "residual_interpolant": "tps",
     },
+    "combined 1 tps-smooth": {
+        "method": "combined",
+        "degree": 1,
+        "residual_interpolant": "tps-smooth",
+    },
+    "combined radial tps-smooth": {
+        "method": "combined",
+        "combined_base": "radial",
+        "residual_interpolant": "tps-smooth",
+    },
 }
 
 

@@ -23,11 +23,11 @@ Its solve is dense, (n + 3)², so plates of more than :data:`MAX_NODES` nodes ar
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import NDArray
 
 from ..errors import EstimationError
@@ -104,19 +104,15 @@ def _system(sites: FloatArray, lam: float = 0.0) -> FloatArray:
     return system
 
 
-def _solve(
-    sites: FloatArray, values: FloatArray, lambdas: tuple[float, ...] = (0.0, 0.0)
-) -> tuple[FloatArray, FloatArray]:
-    """Weights (k, 2) and the affine part (3, 2) of the spline with smoothing λ per
-    output (0: interpolating; one solve where both are equal)."""
+def _solve(sites: FloatArray, values: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Weights (k, 2) and the affine part (3, 2) of the interpolating spline."""
     k = sites.shape[0]
     rhs = np.zeros((k + 3, values.shape[1]))
     rhs[:k] = values
-    sol = np.full_like(rhs, np.nan)
-    for lam in sorted(set(lambdas)):
-        outputs = [o for o, x in enumerate(lambdas) if x == lam]
-        with contextlib.suppress(np.linalg.LinAlgError):  # NaN: refused below
-            sol[:, outputs] = np.linalg.solve(_system(sites, lam), rhs[:, outputs])
+    try:
+        sol = np.asarray(np.linalg.solve(_system(sites), rhs), dtype=np.float64)
+    except np.linalg.LinAlgError:
+        sol = np.full_like(rhs, np.nan)
     if not np.isfinite(sol).all():
         raise _degenerate(k)
     return sol[:k], sol[k:]
@@ -125,20 +121,47 @@ def _solve(
 @dataclass(frozen=True)
 class _BendingBasis:
     """The smoothing spline's eigenbasis at k sites: ``affine`` (k, 3) orthonormal, the
-    span of P = [1, x, y]; ``rough`` (k, k − 3) orthonormal, its complement rotated to
-    diagonalise Φ there, with eigenvalues ``bending`` (≥ 0). The smoother at λ is
-    A = affine affineᵀ + rough diag(d / (d + λ)) roughᵀ."""
+    span of P = [1, x, y] = affine · ``r``; ``rough`` (k, k − 3) orthonormal, its
+    complement rotated to diagonalise Φ there, with eigenvalues ``bending`` (≥ 0). The
+    smoother at λ is A = affine affineᵀ + rough diag(d / (d + λ)) roughᵀ."""
 
     affine: FloatArray
+    r: FloatArray
     rough: FloatArray
     bending: FloatArray
+    phi: FloatArray
 
 
 def _bending_basis(sites: FloatArray) -> _BendingBasis:
     k = sites.shape[0]
-    q, _ = np.linalg.qr(np.column_stack([np.ones(k), sites]), mode="complete")
-    d, V = np.linalg.eigh(q[:, 3:].T @ _phi(sites, sites) @ q[:, 3:])
-    return _BendingBasis(q[:, :3], q[:, 3:] @ V, np.clip(d, 0.0, None))
+    q, r = np.linalg.qr(np.column_stack([np.ones(k), sites]), mode="complete")
+    phi = _phi(sites, sites)
+    # divide and conquer (LAPACK syevd): ~15 % under numpy's eigh on one thread here
+    d, V = scipy.linalg.eigh(q[:, 3:].T @ phi @ q[:, 3:], driver="evd", check_finite=False)
+    return _BendingBasis(q[:, :3], r[:3], q[:, 3:] @ V, np.clip(d, 0.0, None), phi)
+
+
+def _smoothed_solve(
+    basis: _BendingBasis, values: FloatArray, lambdas: tuple[float, float]
+) -> tuple[FloatArray, FloatArray]:
+    """Weights (k, 2) and the affine part (3, 2) of the smoothing spline (λ > 0 per
+    output) from its eigenbasis: Pᵀw = 0 puts w = rough·a, and the rough rows of the
+    system give a = diag(1 / (d + λ)) roughᵀ y; then P c = y − (Φ + λI) w."""
+    k = values.shape[0]
+    weights = np.empty_like(values)
+    affine = np.empty((3, values.shape[1]))
+    for o, lam in enumerate(lambdas):
+        a = (basis.rough.T @ values[:, o]) / (basis.bending + lam)
+        w = basis.rough @ a
+        rest = values[:, o] - basis.phi @ w - lam * w
+        with np.errstate(divide="ignore", invalid="ignore"):
+            affine[:, o] = scipy.linalg.solve_triangular(
+                basis.r, basis.affine.T @ rest, check_finite=False
+            )
+        weights[:, o] = w
+    if not (np.isfinite(weights).all() and np.isfinite(affine).all()):
+        raise _degenerate(k)
+    return weights, affine
 
 
 def kept_noise(lattice: Lattice, sites: FloatArray, lam: float) -> FloatArray:
@@ -172,8 +195,16 @@ def choose_smoothing(
     (ripples 2.5 steps long on a film scanner, 25 × 25 read once: 1.82 µm true error
     against 1.27), and the risk estimate with the spectrum's noise decides, as for the
     smoothing spline."""
-    k = sites.shape[0]
-    basis = _bending_basis(sites)
+    return _choose(_bending_basis(sites), values, noise_var, spectral_var)
+
+
+def _choose(
+    basis: _BendingBasis,
+    values: FloatArray,
+    noise_var: FloatArray | None,
+    spectral_var: tuple[float | None, float | None],
+) -> dict[str, dict[str, Any]]:
+    k = values.shape[0]
     z2 = (basis.rough.T @ values) ** 2  # (k − 3, 2)
     d = basis.bending
     lambdas = RELATIVE_LAMBDAS * (float(d.max()) if d.size and d.max() > 0 else 1.0)
@@ -293,12 +324,14 @@ def tps_table(
     rows, cols = nodes.shape[:2]
     centre, scale = _frame(lattice)
     info: dict[str, Any] = {"interpolant": TPS_LABEL, "nodes": int(sites.shape[0])}
-    lambdas = (0.0, 0.0)
     if smooth:
-        chosen = choose_smoothing((sites - centre) / scale, values, noise_var, spectral_var)
+        basis = _bending_basis((sites - centre) / scale)
+        chosen = _choose(basis, values, noise_var, spectral_var)
         info = {"interpolant": SMOOTH_TPS_LABEL, "nodes": int(sites.shape[0]), **chosen}
         lambdas = (chosen["x"]["lambda"], chosen["y"]["lambda"])
-    weights, affine = _solve((sites - centre) / scale, values, lambdas)
+        weights, affine = _smoothed_solve(basis, values, lambdas)
+    else:
+        weights, affine = _solve((sites - centre) / scale, values)
     at = (nodes.reshape(-1, 2) - centre) / scale
     phi, phi_x, phi_y, phi_xy = _derivative_terms(at, (sites - centre) / scale)
     f = phi @ weights + affine[0] + at @ affine[1:]
