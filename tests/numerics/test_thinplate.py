@@ -369,7 +369,7 @@ def test_the_noise_a_smoothing_map_keeps_is_its_smoother_squared() -> None:
 
 
 def test_a_smoothing_map_that_kept_every_degree_of_freedom_passes_every_node() -> None:
-    sites, values = _noisy(13)
+    _, values = _noisy(13)
     assert thinplate.passes_every_node(tps_table(LATTICE, NODES, values))
     smooth = tps_table(LATTICE, NODES, values, smooth=True)
     assert not thinplate.passes_every_node(smooth)
