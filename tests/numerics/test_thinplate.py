@@ -382,3 +382,16 @@ def test_a_smoothing_map_that_kept_every_degree_of_freedom_passes_every_node() -
     flat = tps_table(LATTICE, NODES, noise, smooth=True)
     assert [flat.smoothing[o]["edf"] for o in ("x", "y")] == pytest.approx([3.0, 3.0], abs=0.1)
     assert not thinplate.passes_every_node(flat)
+
+
+def test_a_smoothing_map_on_too_large_a_plate_is_refused(monkeypatch) -> None:
+    monkeypatch.setattr(thinplate, "MAX_SMOOTH_NODES", 100)
+    _, values = _noisy(14)
+    tps_table(LATTICE, NODES, values)  # the interpolating map takes 117
+    with pytest.raises(EstimationError) as err:
+        tps_table(LATTICE, NODES, values, smooth=True)
+    assert err.value.message == (
+        "a smoothing thin-plate residual map takes at most 100 nodes (its smoothing is "
+        "chosen by an eigendecomposition, in every fold of its cross-validation too, which "
+        "grows as n³), the plate has 117: use residual_interpolant 'spline'"
+    )

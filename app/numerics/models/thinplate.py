@@ -39,6 +39,11 @@ from .residual import PatchTable, coarse_indices
 #: nodes and grows as n³ (so does the cross-validation's inverse of the system).
 MAX_NODES = 1200
 
+#: Largest plate a smoothing thin-plate map is fitted on: an eigendecomposition of its
+#: system a fit, refitted in each of the cross-validation's folds — a calibration of 1,200
+#: nodes took 15–24 s, of 600 about 2 s.
+MAX_SMOOTH_NODES = 600
+
 #: How a thin-plate table is marked in its ``smoothing`` record (and so in the export).
 TPS_LABEL = "thin-plate spline"
 SMOOTH_TPS_LABEL = "thin-plate smoothing spline"
@@ -52,11 +57,18 @@ _HERMITE = np.array(
 )
 
 
-def check_size(n: int) -> None:
+def check_size(n: int, smooth: bool = False) -> None:
     if n > MAX_NODES:
         raise EstimationError(
             f"a thin-plate residual map takes at most {MAX_NODES} nodes (its dense solve "
             f"grows as n³), the plate has {n}: use residual_interpolant 'spline'"
+        )
+    if smooth and n > MAX_SMOOTH_NODES:
+        raise EstimationError(
+            f"a smoothing thin-plate residual map takes at most {MAX_SMOOTH_NODES} nodes "
+            "(its smoothing is chosen by an eigendecomposition, in every fold of its "
+            f"cross-validation too, which grows as n³), the plate has {n}: use "
+            "residual_interpolant 'spline'"
         )
 
 
@@ -319,7 +331,7 @@ def tps_table(
     The spline is solved on coordinates centred on the plate and scaled by its half span
     (an interpolating spline does not depend on either; its system's conditioning does;
     λ is relative to that frame)."""
-    check_size(sites.shape[0])
+    check_size(sites.shape[0], smooth)
     nodes = lattice.nodes()
     rows, cols = nodes.shape[:2]
     centre, scale = _frame(lattice)
