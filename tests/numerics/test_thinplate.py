@@ -9,7 +9,7 @@ from scipy.interpolate import RBFInterpolator
 from app.numerics.errors import EstimationError, ParameterError
 from app.numerics.lattice import Lattice, NodeData
 from app.numerics.methods import fit_model
-from app.numerics.models import thinplate
+from app.numerics.models import combined, thinplate
 from app.numerics.models.thinplate import tps_table
 from app.numerics.params import FitParams
 from app.numerics.plate import Plate
@@ -339,19 +339,27 @@ def test_a_spectrum_showing_less_noise_than_gcv_implies_decides() -> None:
     assert low["y"] == gcv["y"]  # 1.0 is above the 0.04 GCV implies
 
 
-def test_a_film_scanner_read_once_keeps_its_ripples() -> None:
-    """Ripples 2.5 steps long read once on 25 × 25 nodes: the spectrum's noise keeps
-    them where GCV alone smoothed them away (1.82 µm true error; 1.27 with it)."""
-    plate = Plate(25, 25, 8.0, 8.0)
+def test_a_film_scanner_read_once_keeps_its_ripples(monkeypatch) -> None:
+    """Ripples 2.5 steps long read once on 24 × 24 nodes: the spectrum's noise keeps
+    them where GCV alone smoothed them away (1.84 µm true error; 1.33 with it)."""
+    plate = Plate(24, 24, 8.0, 8.0)
     device = SimulatedDevice.film_scanner(plate)
     sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=26)
     data = NodeData.of_measurement(sim.measurement)
     params = FitParams(method="combined", degree=3, residual_interpolant="tps-smooth")
+    xy = points_on_plate(plate, 4000, seed=12)
+    uv = device.distort(xy)
+
+    def error(model) -> float:
+        return float(np.sqrt(np.mean(np.sum((model.forward(uv).points - xy) ** 2, 1)))) * 1e3
+
     model = fit_model(data, params)
     assert model.forward_table.smoothing["x"]["noise_from"] == "spectrum"
-    xy = points_on_plate(plate, 4000, seed=12)
-    error = np.sqrt(np.mean(np.sum((model.forward(device.distort(xy)).points - xy) ** 2, 1)))
-    assert error * 1e3 < 1.4
+    with_spectrum = error(model)
+    monkeypatch.setattr(combined, "_spectral_noise", lambda residuals, valid: (None, None))
+    gcv_alone = fit_model(data, params)
+    assert gcv_alone.forward_table.smoothing["x"]["rule"] == "gcv"
+    assert with_spectrum < 1.4 < 1.8 < error(gcv_alone)
 
 
 def test_the_noise_a_smoothing_map_keeps_is_its_smoother_squared() -> None:

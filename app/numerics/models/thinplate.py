@@ -204,8 +204,8 @@ def choose_smoothing(
     ``spectral_var``, the noise variance per output read off the residuals' spectrum on
     the lattice (:meth:`.residual.GridSmoother.spectral_noise`, a plate read once), is
     below the RSS / tr(I − A) GCV's λ implies: GCV took a rough distortion for noise
-    (ripples 2.5 steps long on a film scanner, 25 × 25 read once: 1.82 µm true error
-    against 1.27), and the risk estimate with the spectrum's noise decides, as for the
+    (ripples 2.5 steps long on a film scanner, 24 × 24 read once: 1.84 µm true error
+    against 1.33), and the risk estimate with the spectrum's noise decides, as for the
     smoothing spline."""
     return _choose(_bending_basis(sites), values, noise_var, spectral_var)
 
