@@ -80,16 +80,18 @@ TIE_RULE = (
     "simplest tied candidate wins, unless it is a global model (poly, radial) and "
     "tied residual maps through every node (a bilinear table at k=1, the thin-plate "
     "spline) have lower held-out errors (a held-out node judges such a map across a "
-    "two-step gap, where it is used across one), then the lowest of those"
+    "two-step gap, where it is used across one), then the lowest of those; the "
+    "simplest is the one of fewest fitted parameters, between equals the one of lower "
+    "held-out error"
 )
 
 
 def default_candidates() -> list[dict[str, Any]]:
     """poly 1–7; radial 1–4 terms with and without tangential terms; combined on
     polynomials of degree 2–4 and on the radial model, each with a bilinear and a
-    spline residual, and on poly 3 and the radial model with the interpolating and the
-    smoothing thin-plate map (refused on plates above its node limit: the row says so);
-    interpolation."""
+    spline residual, on poly 3 and the radial model with the interpolating thin-plate
+    map, and on poly 1, poly 3 and the radial model with the smoothing one (refused on
+    plates above their node limits: the row says so); interpolation."""
     combined = [
         {"method": "combined", "combined_base": base, "degree": d, "residual_interpolant": ri}
         for base, d in (("poly", 2), ("poly", 3), ("poly", 4), ("radial", 3))

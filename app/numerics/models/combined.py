@@ -327,6 +327,37 @@ def _spectral_noise(residuals: FloatArray, valid: BoolArray) -> tuple[float | No
     return out[0], out[1]
 
 
+def _thin_plate_tables(
+    data: NodeData,
+    forward: BaseMap,
+    forward_sites: tuple[FloatArray, FloatArray],
+    inverse_sites: tuple[FloatArray, FloatArray],
+    smooth: bool,
+) -> tuple[PatchTable, PatchTable]:
+    """The thin-plate maps of (sites, residuals on the lattice) forward and inverse: the
+    forward one through the base images, where x = b + S(b) reads it. A smoothing map's
+    λ follows the residuals' noise: the repetitions', or on a plate read once the
+    spectrum's where it is below what GCV implies."""
+    U = data.flat()[0]
+    noises = _residual_noise(data, forward, U) if smooth else (None, None)
+    tables = []
+    for (sites, residuals), noise in zip((forward_sites, inverse_sites), noises, strict=True):
+        spectral = (
+            _spectral_noise(residuals, data.valid) if smooth and noise is None else (None, None)
+        )
+        tables.append(
+            tps_table(
+                data.lattice,
+                sites,
+                residuals[data.valid],
+                smooth=smooth,
+                noise_var=noise,
+                spectral_var=spectral,
+            )
+        )
+    return tables[0], tables[1]
+
+
 def fit_combined(
     data: NodeData,
     degree: int,
@@ -354,22 +385,8 @@ def fit_combined(
     itab: ResidualMap
     on_base = interpolant != "bilinear"
     if interpolant in ("tps", "tps-smooth"):
-        # the forward map through the base images, where x = b + S(b) reads it
         smooth = interpolant == "tps-smooth"
-        fnoise, inoise = _residual_noise(data, fwd, U) if smooth else (None, None)
-        ftab, itab = (
-            tps_table(
-                data.lattice,
-                sites,
-                res[valid],
-                smooth=smooth,
-                noise_var=noise,
-                spectral_var=_spectral_noise(res, valid)
-                if smooth and noise is None
-                else (None, None),
-            )
-            for sites, res, noise in ((images, fres, fnoise), (X, ires, inoise))
-        )
+        ftab, itab = _thin_plate_tables(data, fwd, (images, fres), (X, ires), smooth)
     elif on_base:
         fnoise, inoise = _residual_noise(data, fwd, U)
         ftab = spline_table(data.lattice, valid, fres, fnoise, on_base_image=True)
