@@ -244,3 +244,29 @@ def test_a_thin_plate_residual_map_over_http(client: TestClient, keys: Keys) -> 
         "a thin-plate residual map takes at most 1200 nodes (its dense solve grows as n³), "
         "the plate has 1271: use residual_interpolant 'spline'"
     )
+
+
+def test_a_smoothing_thin_plate_map_over_http(client: TestClient, keys: Keys) -> None:
+    """combined with residual_interpolant tps-smooth: the core's fit, its λ per output in
+    the exported tables; a plate above its 600-node limit refused with the numbers."""
+    device = make_device(client)
+    grid = upload(client, device, params={"fit": "false"})["grid"]["id"]
+    params = {"method": "combined", "degree": 1, "residual_interpolant": "tps-smooth"}
+    cal = fit_calibration(client, device, grid, keys.operator, params=params)
+    expected = fit(simulated(), FitParams.resolve(overrides=params))
+    assert cal["params"]["residual_interpolant"] == "tps-smooth"
+    assert cal["summary"] == expected.summary
+    big = upload(
+        client, device, simulated(rows=25, cols=25, repetitions=1), params={"fit": "false"}
+    )
+    r = client.post(
+        f"/v1/devices/{device}/calibrations",
+        json={"grid_id": big["grid"]["id"], "params": params},
+        headers=keys.operator,
+    )
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"] == (
+        "a smoothing thin-plate residual map takes at most 600 nodes (its smoothing is "
+        "chosen by an eigendecomposition, in every fold of its cross-validation too, which "
+        "grows as n³), the plate has 625: use residual_interpolant 'spline'"
+    )

@@ -21,6 +21,11 @@ PROFILES: dict[str, dict[str, Any]] = {
     "interp": {"method": "interp"},
     "combined": {"method": "combined", "degree": 3},
     "thin-plate": {"method": "combined", "residual_interpolant": "tps"},
+    "smoothing thin-plate": {
+        "method": "combined",
+        "degree": 1,
+        "residual_interpolant": "tps-smooth",
+    },
 }
 RNG = np.random.default_rng(0)
 # The simulated scanner reports counts, about 1000 per mm around (100000, 100000); the
