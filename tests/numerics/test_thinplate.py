@@ -77,12 +77,14 @@ def test_scattered_sites_and_holes() -> None:
 
 def test_degenerate_and_oversized_plates_are_refused(monkeypatch) -> None:
     line = np.stack([np.linspace(-10, 10, 8), np.zeros(8)], -1)
-    with pytest.raises(EstimationError) as err:
-        tps_table(LATTICE, line, np.zeros((8, 2)))
-    assert err.value.message == (
-        "the thin-plate residual map cannot be solved on these 8 nodes (all on one line, "
-        "or two at the same place)"
-    )
+    near = line + [0.0, 1e-14] * np.random.default_rng(1).normal(size=line.shape)
+    for sites, smooth in ((line, False), (line, True), (near, True)):
+        with pytest.raises(EstimationError) as err:
+            tps_table(LATTICE, sites, np.ones((8, 2)), smooth=smooth)
+        assert err.value.message == (
+            "the thin-plate residual map cannot be solved on these 8 nodes (all on one "
+            "line, or two at the same place)"
+        )
     monkeypatch.setattr(thinplate, "MAX_NODES", 100)
     with pytest.raises(EstimationError) as err:
         tps_table(LATTICE, NODES, _field(NODES))

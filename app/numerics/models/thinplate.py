@@ -44,6 +44,10 @@ MAX_NODES = 1200
 #: nodes took 15–24 s, of 600 about 2 s.
 MAX_SMOOTH_NODES = 600
 
+#: Smallest pivot of the sites' affine design [1, x, y] (relative to its largest) below
+#: which they lie on one line and the smoothing spline's affine part is not determined.
+AFFINE_RCOND = 1e-10
+
 #: How a thin-plate table is marked in its ``smoothing`` record (and so in the export).
 TPS_LABEL = "thin-plate spline"
 SMOOTH_TPS_LABEL = "thin-plate smoothing spline"
@@ -160,16 +164,18 @@ def _smoothed_solve(
     output) from its eigenbasis: Pᵀw = 0 puts w = rough·a, and the rough rows of the
     system give a = diag(1 / (d + λ)) roughᵀ y; then P c = y − (Φ + λI) w."""
     k = values.shape[0]
+    pivots = np.abs(np.diag(basis.r))
+    if pivots.min() <= AFFINE_RCOND * pivots.max():  # sites on (or next to) one line
+        raise _degenerate(k)
     weights = np.empty_like(values)
     affine = np.empty((3, values.shape[1]))
     for o, lam in enumerate(lambdas):
         a = (basis.rough.T @ values[:, o]) / (basis.bending + lam)
         w = basis.rough @ a
         rest = values[:, o] - basis.phi @ w - lam * w
-        with np.errstate(divide="ignore", invalid="ignore"):
-            affine[:, o] = scipy.linalg.solve_triangular(
-                basis.r, basis.affine.T @ rest, check_finite=False
-            )
+        affine[:, o] = scipy.linalg.solve_triangular(
+            basis.r, basis.affine.T @ rest, check_finite=False
+        )
         weights[:, o] = w
     if not (np.isfinite(weights).all() and np.isfinite(affine).all()):
         raise _degenerate(k)
