@@ -61,8 +61,9 @@ plate steps, a flexible smoother's extrapolate wildly at the corners. Each node'
 residual, less the smooth trend of all of them (what a model that does not fit leaves
 everywhere), times √(1 − h) (its leverage: a held-out residual's variance is σ²/(1 − h)),
 is standardised per coordinate by the larger of 1.4826 · MAD and the RMS without the
-largest 2 %; t = Σ_c (d_c / s_c)² ≈ χ²(2) on a clean plate. A node is misplaced when
-its tail probability exp(−t/2) is below α/n (Bonferroni over the n nodes, α =
+largest 2 %; t = Σ_c (d_c / s_c)² ≈ 2·F(2, n) on a clean plate (the scales are estimated
+from the n residuals). A node is misplaced when its tail probability is below α/n
+(Bonferroni over the n nodes, α =
 :data:`ALPHA`: on a clean plate the chance that any node is listed is at most α), and the
 test is repeated without the nodes found, so one bad node cannot hide another. A round
 takes the worst node and every other one above the threshold that is not next to a worse
@@ -85,6 +86,7 @@ from scipy.fft import dctn
 from scipy.ndimage import uniform_filter
 from scipy.optimize import brentq
 from scipy.stats import chi2
+from scipy.stats import f as f_dist
 
 from . import dense, kernel_calls
 from .bases import n_terms, vander2d
@@ -1341,8 +1343,14 @@ def _leave_out(data: NodeData, params: FitParams) -> _LeaveOut:
 
 
 def threshold(n: int) -> float:
-    """t above which a node is misplaced: P(χ²(2) > t) = ALPHA / n."""
-    return -2.0 * math.log(ALPHA / max(n, 1))
+    """t above which a node is misplaced: P(2·F(2, n) > t) = ALPHA / n.
+
+    t = Σ_c (d_c / s_c)² divides by scales estimated from the n residuals themselves, so
+    on a clean plate it is 2·F(2, n), not χ²(2), whose tail is too thin at α/n: lens
+    plates listed a node on 1.2–2.0 % of 400 clean plates for a designed 1 %, 0.8 % with
+    this threshold (18.7 → 20.3 at 117 nodes; 23.0 → 23.3 at 975, where the two agree)."""
+    n = max(n, 1)
+    return 2.0 * float(f_dist.isf(ALPHA / n, 2, n))
 
 
 def reference_params(params: FitParams, data: NodeData) -> FitParams:
