@@ -13,11 +13,12 @@ map — and so, with them, each tied candidate's alternatives that differ from i
 only in the residual map (spline or bilinear, its step and values): a node fold
 judges a residual map by how it fills a gap two steps wide, not by how it
 interpolates at the density it will be used at, and structure a few steps long
-makes every map fill that gap equally badly. Among those within that check's
-standard error of its best — or among all tied candidates on a plate read once —
-the simplest wins (:func:`complexity`: the number of fitted parameters, then the
-order listed), so the choice is deterministic and never rewards a flexible model
-for noise — except that on a plate read once or twice the lowest of the tied residual
+makes every map fill that gap equally badly. The lowest of those wins (held-out
+readings carry noise no fit to the others can follow: a flexible model fitted to
+noise comes out worse there). On a plate read once or twice the simplest tied
+candidate wins (:func:`complexity`: the number of fitted parameters, then the lower
+held-out figure, then the order listed), so the choice is deterministic and never
+rewards a flexible model for noise — except that the lowest of the tied residual
 maps through every node (a bilinear table at k = 1, the thin-plate spline) whose
 held-out node error is below the simplest global model's wins over it
 (:func:`_simplest_by_nodes`: a node fold overstates such a map's error at full density).
@@ -75,8 +76,8 @@ TIE_RULE = (
     "three times, the lowest error against held-out repetitions (fitted at full "
     "density on the others, the 8 tied candidates of lowest held-out error and "
     "their alternatives differing only in the residual map, the 2 % of nodes where "
-    "they disagree most left out; candidates within its standard error of it are "
-    "tied again), and the simplest of those wins; on a plate read once or twice, the "
+    "they disagree most left out), and the lowest of those wins (the simplest among "
+    "equals within rounding); on a plate read once or twice, the "
     "simplest tied candidate wins, unless it is a global model (poly, radial) and "
     "tied residual maps through every node (a bilinear table at k=1, the thin-plate "
     "spline) have lower held-out errors (a held-out node judges such a map across a "
@@ -395,9 +396,15 @@ def _tie_break(
             if i in alternatives:  # checked as another residual map of a tied candidate
                 check["map_alternative_of"] = rows[alternatives[i]]["label"]
             rows[i]["repetition_check"] = check
+        # The lowest against held-out readings wins: they judge every candidate at full
+        # density with noise no fit to the others can follow, so a flexible model fitted
+        # to noise comes out worse, not tied (the simplest within the check's standard
+        # error, as before 2026-12-25, gave up 5-10 % on lens plates read five times and
+        # 7 % on a worn random field); among equals within rounding, the simplest.
         lowest = min(sq, key=lambda i: (float(np.mean(sq[i])), i))
         scale = float(np.mean(sq[lowest]))
-        return _simplest(rows, [i for i in sq if _within_se(sq[i] - sq[lowest], scale)])
+        equal = [i for i in sq if float(np.mean(sq[i] - sq[lowest])) <= ROUNDING * scale]
+        return _simplest(rows, equal)
 
     return by_repetitions
 
