@@ -405,9 +405,11 @@ def _smoother_leverages(
     assert isinstance(model, CombinedModel)
     U, X, w, rows, cols = data.flat()
     thin_plate = params.residual_interpolant == "tps-smooth"
+    # a thin-plate map's sites: the forward one's are the base images
+    forward_sites = model.forward_base(U) if thin_plate else U
     out = []
     for inputs, outputs, sites, table, what in (
-        (U, X, model.forward_base(U), model.forward_table, "combined forward radial"),
+        (U, X, forward_sites, model.forward_table, "combined forward radial"),
         (X, U, X, model.inverse_table, "combined inverse radial"),
     ):
         if params.combined_base == "radial":

@@ -3,6 +3,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 
 from app.numerics.fit import fit
@@ -220,53 +221,45 @@ def test_auto_on_a_three_row_plate(client: TestClient, keys: Keys) -> None:
     assert any(r["error"] is None for r in spline)
 
 
-def test_a_thin_plate_residual_map_over_http(client: TestClient, keys: Keys) -> None:
-    """combined with residual_interpolant tps: fitted and stored as the core's fit (its
-    transforms: tests/api/test_transforms.py); a plate above its node limit is refused
-    with the numbers (422)."""
+@pytest.mark.parametrize(
+    ("params", "big", "refusal"),
+    [
+        (
+            {"method": "combined", "residual_interpolant": "tps"},
+            (31, 41),
+            "a thin-plate residual map takes at most 1200 nodes (its dense solve grows as "
+            "n³), the plate has 1271: use residual_interpolant 'spline'",
+        ),
+        (
+            {"method": "combined", "degree": 1, "residual_interpolant": "tps-smooth"},
+            (25, 25),
+            "a smoothing thin-plate residual map takes at most 600 nodes (its smoothing is "
+            "chosen by an eigendecomposition, in every fold of its cross-validation too, "
+            "which grows as n³), the plate has 625: use residual_interpolant 'spline'",
+        ),
+    ],
+    ids=["tps", "tps-smooth"],
+)
+def test_a_thin_plate_residual_map_over_http(
+    client: TestClient, keys: Keys, params: dict, big: tuple[int, int], refusal: str
+) -> None:
+    """combined with a thin-plate residual map, interpolating or smoothing: fitted and
+    stored as the core's fit (its transforms: tests/api/test_transforms.py); a plate above
+    its node limit is refused with the numbers (422)."""
     device = make_device(client)
     grid = upload(client, device, params={"fit": "false"})["grid"]["id"]
-    params = {"method": "combined", "residual_interpolant": "tps"}
     cal = fit_calibration(client, device, grid, keys.operator, params=params)
     expected = fit(simulated(), FitParams.resolve(overrides=params))
-    assert cal["params"]["residual_interpolant"] == "tps"
+    assert cal["params"]["residual_interpolant"] == params["residual_interpolant"]
     assert cal["summary"] == expected.summary
-    big = upload(
-        client, device, simulated(rows=31, cols=41, repetitions=1), params={"fit": "false"}
+    rows, cols = big
+    large = upload(
+        client, device, simulated(rows=rows, cols=cols, repetitions=1), params={"fit": "false"}
     )
     r = client.post(
         f"/v1/devices/{device}/calibrations",
-        json={"grid_id": big["grid"]["id"], "params": params},
+        json={"grid_id": large["grid"]["id"], "params": params},
         headers=keys.operator,
     )
     assert r.status_code == 422, r.text
-    assert r.json()["detail"] == (
-        "a thin-plate residual map takes at most 1200 nodes (its dense solve grows as n³), "
-        "the plate has 1271: use residual_interpolant 'spline'"
-    )
-
-
-def test_a_smoothing_thin_plate_map_over_http(client: TestClient, keys: Keys) -> None:
-    """combined with residual_interpolant tps-smooth: the core's fit, its λ per output in
-    the exported tables; a plate above its 600-node limit refused with the numbers."""
-    device = make_device(client)
-    grid = upload(client, device, params={"fit": "false"})["grid"]["id"]
-    params = {"method": "combined", "degree": 1, "residual_interpolant": "tps-smooth"}
-    cal = fit_calibration(client, device, grid, keys.operator, params=params)
-    expected = fit(simulated(), FitParams.resolve(overrides=params))
-    assert cal["params"]["residual_interpolant"] == "tps-smooth"
-    assert cal["summary"] == expected.summary
-    big = upload(
-        client, device, simulated(rows=25, cols=25, repetitions=1), params={"fit": "false"}
-    )
-    r = client.post(
-        f"/v1/devices/{device}/calibrations",
-        json={"grid_id": big["grid"]["id"], "params": params},
-        headers=keys.operator,
-    )
-    assert r.status_code == 422, r.text
-    assert r.json()["detail"] == (
-        "a smoothing thin-plate residual map takes at most 600 nodes (its smoothing is "
-        "chosen by an eigendecomposition, in every fold of its cross-validation too, which "
-        "grows as n³), the plate has 625: use residual_interpolant 'spline'"
-    )
+    assert r.json()["detail"] == refusal

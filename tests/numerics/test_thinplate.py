@@ -218,7 +218,8 @@ def _hat(sites: np.ndarray, lam: float) -> np.ndarray:
     """The smoother matrix A (ŷ = A y) of the smoothing spline, by dense solves of the
     system for every unit vector: the brute force that the eigenvalue sums must equal."""
     k = sites.shape[0]
-    system = thinplate._system(sites, lam)
+    system = thinplate._system(sites)
+    system[np.arange(k), np.arange(k)] += lam  # [[Φ + λI, P], [Pᵀ, 0]]
     rhs = np.zeros((k + 3, k))
     rhs[:k] = np.eye(k)
     sol = np.linalg.solve(system, rhs)

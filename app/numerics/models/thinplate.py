@@ -108,12 +108,11 @@ def _derivative_terms(
     return 0.5 * r2 * log_r2, dx * slope, dy * slope, 2.0 * dx * dy / r2
 
 
-def _system(sites: FloatArray, lam: float = 0.0) -> FloatArray:
-    """The system [[Φ + λI, P], [Pᵀ, 0]], P = [1, x, y]: (k + 3)²; λ = 0 interpolates."""
+def _system(sites: FloatArray) -> FloatArray:
+    """The interpolation system [[Φ, P], [Pᵀ, 0]], P = [1, x, y]: (k + 3)²."""
     k = sites.shape[0]
     system = np.zeros((k + 3, k + 3))
     system[:k, :k] = _phi(sites, sites)
-    system[np.arange(k), np.arange(k)] += lam
     system[:k, k] = system[k, :k] = 1.0
     system[:k, k + 1 :] = sites
     system[k + 1 :, :k] = sites.T
