@@ -34,8 +34,11 @@ device. Per output coordinate c and plate node i,
   two degrees higher sees (the mean square of their difference at the nodes less its
   noise kσ²/n, beyond its standard error σ²√(2k)/n: k extra terms resolve a misfit they
   can follow √(n/k) times finer than the held-out residuals, whose noise fills all n
-  nodes); for a radial calibration the misfit four more radial terms see
-  (:func:`_nested_radial`). Then what those views and the noise leave unexplained, by
+  nodes); for a radial calibration the misfit four more radial terms see, over each
+  node's cell, not at the node alone (:func:`_nested_radial`: on a coarse plate the fit
+  bends to the nodes and misses most between them), the other views then seeing only
+  what the richer model leaves in the held-out residuals. Then what those views and the
+  noise leave unexplained, by
   three more: each node and each 3 × 3 neighbourhood (:func:`_local_excess`, within a
   budget of false detections), and the cosine spectrum of the held-out residuals, where a periodic
   error below every node's noise gathers (:func:`_spectral_excess`). For a bilinear
@@ -568,22 +571,20 @@ def uncertainty_of(
             _nested_excess(X, fit_inv, w, params.degree, noise_dev.mean(axis=0)),
         ]
     )
+    # A radial map's as more radial terms see it; the other views then see what those
+    # leave in the held-out residuals (their views of the same misfit at the nodes, each
+    # noisy, would otherwise be taken at their largest).
+    explained: list[FloatArray | float] = [0.0, 0.0]
     if params.method == "radial":
-        nested = [_nested_radial(U, X, w, params, noise_x, "radial forward"), None]
-        if model.inverse_mode == "exact" and nested[0] is not None:
-            # The exact inverse's misfit is the forward's through its slope: −J⁻¹ m.
-            slope = inverse_jacobian(model, U)
-            with np.errstate(invalid="ignore"):
-                through = np.einsum("nck,nk->nc", slope**2, nested[0])
-            nested[1] = np.where(np.isfinite(through), through, 0.0)
-        else:
-            nested[1] = _nested_radial(X, U, w, params, noise_dev, "radial inverse")
+        for k, view in enumerate(_radial_views(model, data, params, noise_x, noise_dev)):
+            if view is not None:
+                nested[k], explained[k] = view.error2, view.at_nodes
     maps: list[UncertaintyMap] = []
     info: dict[str, Any] = {}
     for k, (name, noise, h, cv_res) in enumerate(
         (
-            ("forward", noise_x, h_fwd, cv.forward / UM_PER_MM),
-            ("inverse", noise_dev, h_inv, cv.inverse),
+            ("forward", noise_x, h_fwd, cv.forward / UM_PER_MM - explained[0]),
+            ("inverse", noise_dev, h_inv, cv.inverse - explained[1]),
         )
     ):
         # Either view of the model error can miss what the other sees: a coherent local
@@ -637,6 +638,36 @@ def uncertainty_of(
     return Uncertainty(maps[0], maps[1], info)
 
 
+def _radial_views(
+    model: CalibrationModel,
+    data: NodeData,
+    params: FitParams,
+    noise_x: FloatArray,
+    noise_dev: FloatArray,
+) -> tuple[NestedView | None, NestedView | None]:
+    """:func:`_nested_radial` of a radial calibration's forward and inverse maps, over
+    each node's cell; an exact inverse takes the forward's through its slope."""
+    U, X, w, rows, cols = data.flat()
+    cells = cell_points(data.lattice, rows, cols)
+    # The forward map's inputs about a node: the cell's device readings.
+    images = model.inverse(cells.reshape(-1, 2)).points.reshape(cells.shape)
+    images = np.where(np.isfinite(images), images, U[:, None, :])
+    forward = _nested_radial(U, X, w, params, noise_x, images, "radial forward")
+    if model.inverse_mode != "exact":
+        return forward, _nested_radial(X, U, w, params, noise_dev, cells, "radial inverse")
+    if forward is None:
+        return None, None
+    # The exact inverse's misfit is the forward's m through its slope, −J⁻¹ m.
+    slope = inverse_jacobian(model, U)
+    with np.errstate(invalid="ignore"):
+        error2 = np.einsum("nck,nk->nc", slope**2, forward.error2)
+        at_nodes = -np.einsum("nck,nk->nc", slope, forward.at_nodes)
+    ok = np.isfinite(error2).all(axis=1) & np.isfinite(at_nodes).all(axis=1)
+    return forward, NestedView(
+        np.where(ok[:, None], error2, 0.0), np.where(ok[:, None], at_nodes, 0.0)
+    )
+
+
 #: A polynomial calibration's model error is also measured against the polynomial this
 #: many degrees higher (nested), where the plate supports it with room to spare.
 NESTED_EXTRA_DEGREES = 2
@@ -686,6 +717,19 @@ def _nested_excess(
 NESTED_RADIAL_TERMS = 4
 #: ... counted where their energy exceeds its noise by this many standard errors.
 NESTED_RADIAL_Z = 2.0
+#: ... where the richer fit keeps at least this many residuals per parameter.
+NESTED_RADIAL_DOF = 2
+#: Singular values of the whitened richer design below this share of the largest are
+#: dropped (high radial powers on a coarse plate are nearly collinear).
+NESTED_RCOND = 1e-10
+
+
+@dataclass(frozen=True)
+class NestedView:
+    """A radial map's model error as more radial terms see it (:func:`_nested_radial`)."""
+
+    error2: FloatArray  # (n, 2) squared model error, the mean over each node's cell
+    at_nodes: FloatArray  # (n, 2) the richer fit's difference from the map at the nodes
 
 
 def _nested_radial(
@@ -694,52 +738,90 @@ def _nested_radial(
     w: FloatArray,
     params: FitParams,
     noise: FloatArray,
+    around: FloatArray,
     what: str,
-) -> FloatArray | None:
-    """(n, 2) squared model error of a radial map at each node as
-    :data:`NESTED_RADIAL_TERMS` more radial terms see it: the fit's residuals, whitened
-    by their noise ``noise`` (n, 2), projected onto the extra terms' columns beyond the
-    fit's own Jacobian; where the projection's energy exceeds its noise, χ²(K), by
-    :data:`NESTED_RADIAL_Z` standard errors √(2K), the projected field squared less its
-    noise (the extra columns' leverage) at each node, else 0. None where the plate has no
-    room (fewer than four residuals per parameter) or the fit fails.
+) -> NestedView | None:
+    """The squared model error of a radial map about each node as
+    :data:`NESTED_RADIAL_TERMS` more radial terms see it; None where the plate leaves
+    the richer fit fewer than :data:`NESTED_RADIAL_DOF` residuals per parameter, or the
+    fit fails.
+
+    The fit's residuals, whitened by their noise ``noise`` (n, 2), are fitted again by
+    the linearised model with the extra radial coefficients. Where the extra terms'
+    share of that fit exceeds its noise, χ²(K), by :data:`NESTED_RADIAL_Z` standard
+    errors √(2K), the model error at a point is the richer fit's difference from the
+    calibration there, squared, less that difference's noise variance; each node takes
+    its mean over ``around`` (n, S, 2): S input points covering the node's cell. Else 0.
+    With it, the difference at the nodes: what the other views need not see again.
 
     A lens whose radial profile the polynomial in r² cannot follow (an equidistant
     fisheye's arctangent) leaves a residual that oscillates along the radius, below a
-    node's noise and changing sign from node to node: the richer radial polynomial follows
-    it with few extra parameters, so it is resolved as a polynomial's misfit is by
-    :func:`_nested_excess`."""
+    node's noise and changing sign from node to node, and largest between the radii the
+    nodes sample: on a 5 × 7 plate twice what held-out nodes show (the fit bends to the
+    nodes). The richer radial polynomial follows it with few extra parameters, at the
+    nodes and between them."""
     n = inputs.shape[0]
     try:
         fit = fit_radial_map(inputs, outputs, w, params.radial_terms, params.tangential, what=what)
     except CalibrationError:
         return None
-    J = fit.jacobian
-    if J.shape[0] < 4 * (J.shape[1] + NESTED_RADIAL_TERMS):
-        return None
-    m = fit.map
-    d = (inputs - np.asarray(m.center)) / m.scale
-    r2 = np.sum(d * d, axis=1)
-    M = m.affine[:, 1:]
-    extra = []
-    for j in range(len(m.radial) + 1, len(m.radial) + 1 + NESTED_RADIAL_TERMS):
-        a, b = d[:, 0] * r2**j, d[:, 1] * r2**j
-        extra.append(np.concatenate([M[0, 0] * a + M[0, 1] * b, M[1, 0] * a + M[1, 1] * b]))
-    E = np.stack(extra, axis=1) * fit.sqrt_weights[:, None]
-    # Rows whitened: a weighted residual's noise is sw² σ² in the solver's output units.
-    flat = np.concatenate([noise[:, 0], noise[:, 1]])  # x rows, then y rows
-    sd = fit.sqrt_weights * np.sqrt(flat) / fit.output_scale
-    with np.errstate(divide="ignore", invalid="ignore"):
-        white = np.where(sd > 0, 1.0 / sd, 0.0)
-    q_own, _ = np.linalg.qr(J * white[:, None])
-    Ew = E * white[:, None]
-    q_extra, _ = np.linalg.qr(Ew - q_own @ (q_own.T @ Ew))
-    field = q_extra @ (q_extra.T @ (fit.weighted_residuals * white))
     k = NESTED_RADIAL_TERMS
-    if float(field @ field) <= k + NESTED_RADIAL_Z * math.sqrt(2.0 * k):
-        return np.zeros((n, 2))
-    excess = np.maximum(0.0, field**2 - np.sum(q_extra**2, axis=1))
-    return np.stack([excess[:n] * flat[:n], excess[n:] * flat[n:]], axis=1)
+    p = fit.jacobian.shape[1]
+    if 2 * n - p - k < NESTED_RADIAL_DOF * (p + k):
+        return None
+    # Rows whitened by their noise, in the solver's normalised output units.
+    flat = np.concatenate([noise[:, 0], noise[:, 1]])  # x rows, then y rows
+    with np.errstate(divide="ignore", invalid="ignore"):
+        white = np.where(flat > 0, fit.output_scale / np.sqrt(flat), 0.0)
+    residuals = (outputs - fit.map(inputs)) / fit.output_scale
+    b = np.concatenate([residuals[:, 0], residuals[:, 1]]) * white
+    design = fit.design_at(inputs, k) * white[:, None]
+    u_own, own = _orthonormal_factor(design[:, :p])
+    u_rich, richer = _orthonormal_factor(design)
+    # The extra terms' share: the richer fit's explained energy beyond the calibration's.
+    energy = float(np.sum((u_rich.T @ b) ** 2) - np.sum((u_own.T @ b) ** 2))
+    if energy <= k + NESTED_RADIAL_Z * math.sqrt(2.0 * k):
+        return NestedView(np.zeros((n, 2)), np.zeros((n, 2)))
+    # The calibration's residuals are (practically) orthogonal to its Jacobian: their
+    # richer fit is the richer model's difference from the calibration, linearised.
+    coef = richer @ (u_rich.T @ b)
+    s = around.shape[1]
+    at = fit.design_at(around.reshape(-1, 2), k)  # (2nS, p + k)
+    diff = at @ coef
+    # Nested least squares: the difference's noise is the difference of the variances.
+    var = np.sum((at @ richer) ** 2, axis=1) - np.sum((at[:, :p] @ own) ** 2, axis=1)
+    excess = (np.maximum(0.0, diff**2 - var) * fit.output_scale**2).reshape(2, n, s)
+    at_nodes = (design / np.where(white > 0, white, 1.0)[:, None]) @ coef * fit.output_scale
+    return NestedView(excess.mean(axis=2).T, at_nodes.reshape(2, n).T)
+
+
+def _orthonormal_factor(a: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """a's thin SVD as (U, V Σ⁻¹), singular values below :data:`NESTED_RCOND` of the
+    largest dropped: U's columns span a's, and a design row g has the fitted value
+    g V Σ⁻¹ Uᵀ b with unit-noise variance |g V Σ⁻¹|²."""
+    u, sv, vt = np.linalg.svd(a, full_matrices=False)
+    keep = sv > sv[0] * NESTED_RCOND
+    return u[:, keep], np.asarray(vt[keep].T / sv[keep])
+
+
+#: Points per axis that sample a node's cell.
+CELL_SAMPLES = 4
+
+
+def cell_points(lattice: Lattice, rows: NDArray[np.int64], cols: NDArray[np.int64]) -> FloatArray:
+    """(n, S, 2) plate positions (mm) covering each node's cell, the plate within half
+    a step of the node: the centres of a CELL_SAMPLES × CELL_SAMPLES subdivision."""
+    t = (np.arange(CELL_SAMPLES) + 0.5) / CELL_SAMPLES
+
+    def axis(index: NDArray[np.int64], count: int, step: float, origin: float) -> FloatArray:
+        lo = np.where(index == 0, 0.0, -0.5)[:, None]
+        hi = np.where(index == count - 1, 0.0, 0.5)[:, None]
+        return np.asarray(origin + step * (index[:, None] + lo + (hi - lo) * t))
+
+    xs = axis(cols, lattice.cols, lattice.step_x, lattice.x0)
+    ys = axis(rows, lattice.rows, lattice.step_y, lattice.y0)
+    grid = np.stack(np.broadcast_arrays(xs[:, None, :], ys[:, :, None]), axis=-1)
+    return np.asarray(grid.reshape(rows.size, CELL_SAMPLES**2, 2))
 
 
 def interpolates_every_node(model: CalibrationModel) -> bool:

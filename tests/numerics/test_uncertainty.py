@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from numpy.testing import assert_allclose
 
 from app.numerics import uncertainty as unc
 from app.numerics.bases import vander2d
@@ -885,7 +886,8 @@ def test_a_lead_screw_ripple_under_the_noise_is_in_the_uncertainty(monkeypatch) 
 def test_a_fisheyes_radial_misfit_under_the_noise_is_in_the_uncertainty(monkeypatch) -> None:
     """A 120° equidistant fisheye on 17 × 25 nodes read once, radial 4: the lens model's
     misfit (0.5 µm RMS, oscillating along the radius, under 1–4 µm of plate-unit noise)
-    is seen by four more radial terms: RMS of error / uncertainty 1.09, 2.19 without."""
+    is seen by four more radial terms: RMS of error / uncertainty 0.80 (1.09 with the view
+    at the nodes alone, before 2026-12-25), 2.19 without."""
     plate = camera_plate(17, 25)
     device = Fisheye(plate, 120.0)
     sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=18)  # type: ignore[arg-type]
@@ -893,7 +895,7 @@ def test_a_fisheyes_radial_misfit_under_the_noise_is_in_the_uncertainty(monkeypa
     model = fit(sim.measurement, params).model
     rms, within = _ratio(model, device, plate)
     assert 0.6 <= rms <= 1.6 and within >= 0.8
-    # The exact inverse: the forward's misfit through the forward's slope, −J⁻¹ m (1.04).
+    # The exact inverse: the forward's misfit through the forward's slope, −J⁻¹ m (0.74).
     exact = fit(sim.measurement, FitParams(method="radial", radial_terms=4, inverse="exact"))
     xy = points_on_plate(plate, 20_000, seed=3)
     res = exact.model.inverse(xy, uncertainty=True)
@@ -915,7 +917,72 @@ def test_the_nested_radial_view_sees_nothing_on_an_exact_lens() -> None:
         sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=seed)
         U, X, w, _, _ = NodeData.of_measurement(sim.measurement).flat()
         noise = np.full(U.shape, 1e-6)  # 1 µm in mm²
-        got = unc._nested_radial(U, X, w, data_params, noise, "radial forward")
-        assert got is not None and got.shape == U.shape
-        quiet += not got.any()
+        got = unc._nested_radial(U, X, w, data_params, noise, U[:, None, :], "radial forward")
+        assert got is not None and got.error2.shape == got.at_nodes.shape == U.shape
+        quiet += not got.error2.any() and not got.at_nodes.any()
     assert quiet >= 5
+
+
+@pytest.mark.parametrize(("rows", "cols", "between"), [(5, 7, 2.0), (9, 13, 1.0)])
+def test_the_nested_radial_view_measures_the_misfit_between_the_nodes(
+    rows: int, cols: int, between: float
+) -> None:
+    """A ptlens moustache, practically noise-free, radial 4: the view's squared model
+    error over each node's cell is the calibration's true squared error there (on 5 × 7
+    nodes over twice what the nodes show: the fit bends to them), and its difference at
+    the nodes is the calibration's residual there."""
+    plate = camera_plate(rows, cols)
+    device = SimulatedDevice.camera_lens("ptlens-moustache", plate)
+    sim = simulate_plate(plate, device, repetitions=1, noise_um=1e-3, seed=2)
+    data = NodeData.of_measurement(sim.measurement)
+    params = FitParams(method="radial", radial_terms=4)
+    model = fit_model(data, params)
+    U, X, w, rows, cols = data.flat()
+    cells = unc.cell_points(data.lattice, rows, cols)
+    images = device.distort(cells.reshape(-1, 2))
+    true2 = ((model.forward(images).points - cells.reshape(-1, 2)) ** 2).reshape(cells.shape)
+    noise = np.full(U.shape, 1e-12)  # 1e-3 µm in mm²
+    view = unc._nested_radial(U, X, w, params, noise, images.reshape(cells.shape), "forward")
+    assert view is not None
+    assert_allclose(view.error2.mean(axis=0), true2.mean(axis=(0, 1)), rtol=0.25)
+    assert np.corrcoef(view.error2.sum(axis=1), true2.mean(axis=1).sum(axis=1))[0, 1] > 0.8
+    residuals = X - model.forward(U).points
+    assert np.corrcoef(view.at_nodes.ravel(), residuals.ravel())[0, 1] > 0.9
+    assert true2.mean() > between * float(np.mean(residuals**2))
+
+
+def test_cell_points_cover_each_nodes_cell_inside_the_plate() -> None:
+    plate = Plate(3, 4, 2.0, 1.0)
+    sim = simulate_plate(plate, SimulatedDevice.film_scanner(plate))
+    data = NodeData.of_measurement(sim.measurement)
+    _, _, _, rows, cols = data.flat()
+    cells = unc.cell_points(data.lattice, rows, cols)
+    assert cells.shape == (12, unc.CELL_SAMPLES**2, 2)
+    # Plate(3, 4, 2.0, 1.0): steps 2 mm in x, 1 mm in y, centred; node (0, 0) at
+    # (−3, −1) has a quarter cell, [−3, −2] × [−1, −0.5]
+    corner = cells[(rows == 0) & (cols == 0)][0]
+    assert_allclose(sorted(set(corner[:, 0].round(9))), [-2.875, -2.625, -2.375, -2.125])
+    assert_allclose(sorted(set(corner[:, 1].round(9))), [-0.9375, -0.8125, -0.6875, -0.5625])
+    inner = cells[(rows == 1) & (cols == 1)][0]  # node (1, 1) at (−1, 0): a whole cell
+    assert_allclose(inner.mean(axis=0), [-1.0, 0.0], atol=1e-12)
+    assert_allclose(inner.min(axis=0), [-1.75, -0.375])
+    x0, x1, y0, y1 = plate.extent
+    assert cells[..., 0].min() >= x0 and cells[..., 0].max() <= x1
+    assert cells[..., 1].min() >= y0 and cells[..., 1].max() <= y1
+
+
+def test_a_coarse_fisheyes_misfit_between_the_nodes_is_in_the_uncertainty(monkeypatch) -> None:
+    """A 120° fisheye on 5 × 7 nodes read five times, radial 4: the lens model's misfit
+    between the nodes is twice what the nodes show and beyond every view at the nodes.
+    Over four noise draws the median RMS of error / uncertainty is 0.74 with the nested
+    view over the cells (0.59–2.51: one draw's misfit is within the view's noise), 1.93
+    without it."""
+    plate = camera_plate(5, 7)
+    device = Fisheye(plate, 120.0)
+    params = FitParams(method="radial", radial_terms=4, inverse="exact")
+    sims = [simulate_plate(plate, device, repetitions=5, seed=seed) for seed in range(4)]  # type: ignore[arg-type]
+    with_view = [_ratio(fit(s.measurement, params).model, device, plate)[0] for s in sims]
+    assert 0.6 <= float(np.median(with_view)) <= 1.6
+    monkeypatch.setattr(unc, "_radial_views", lambda *args: (None, None))
+    without = [_ratio(fit(s.measurement, params).model, device, plate)[0] for s in sims]
+    assert float(np.median(without)) > 1.6

@@ -222,6 +222,28 @@ class RadialFit:
     weighted_residuals: FloatArray  # (2n,) √w (target − fit), x rows then y rows
     sqrt_weights: FloatArray  # (2n,)
     output_scale: float  # output units per normalised unit
+    problem: _Problem = field(repr=False)
+    theta: FloatArray = field(repr=False)  # the solution in the problem's units
+
+    def design_at(self, points: FloatArray, extra_terms: int = 0) -> FloatArray:
+        """(2N, p + extra_terms) unweighted derivatives of the normalised output at
+        ``points`` (input units; x rows, then y) with respect to the parameters, then
+        to ``extra_terms`` further radial coefficients (k_{n+1} …, zero in the fit): the
+        design of the linearised fit with more radial terms, anywhere on the plate."""
+        prob = self.problem
+        d0 = (np.asarray(points, dtype=np.float64) - prob.c0) / prob.scale
+        J = prob.jacobian_at(self.theta, d0)
+        if not extra_terms:
+            return J
+        rp = prob.rp(self.theta)
+        dx, dy = d0[:, 0] - rp[0], d0[:, 1] - rp[1]
+        r2 = dx * dx + dy * dy
+        M = rp[9:15].reshape(2, 3)[:, 1:]
+        extra = []
+        for j in range(prob.terms + 1, prob.terms + 1 + extra_terms):
+            a, b = dx * r2**j, dy * r2**j
+            extra.append(np.concatenate([M[0, 0] * a + M[0, 1] * b, M[1, 0] * a + M[1, 1] * b]))
+        return np.hstack([J, np.stack(extra, axis=1)])
 
 
 class _Problem:
@@ -277,8 +299,13 @@ class _Problem:
         return np.concatenate([rx * self.sw, ry * self.sw])
 
     def jacobian(self, theta: FloatArray) -> FloatArray:
+        J = self.jacobian_at(theta, self.d0)
+        return J * np.concatenate([self.sw, self.sw])[:, None]
+
+    def jacobian_at(self, theta: FloatArray, d0: FloatArray) -> FloatArray:
+        """(2N, p) unweighted ∂output/∂θ at normalised inputs ``d0`` (x rows, then y)."""
         rp = self.rp(theta)
-        dx, dy = self.d0[:, 0] - rp[0], self.d0[:, 1] - rp[1]
+        dx, dy = d0[:, 0] - rp[0], d0[:, 1] - rp[1]
         gx, gy = _distort(dx, dy, rp)
         gxx, gxy, gyy = _distortion_jacobian(dx, dy, rp)
         M = rp[9:15].reshape(2, 3)[:, 1:]
@@ -292,8 +319,7 @@ class _Problem:
             dg += [(2.0 * dx * dy, r2 + 2.0 * dy * dy), (r2 + 2.0 * dx * dx, 2.0 * dx * dy)]
         cols_x = [M[0, 0] * a + M[0, 1] * b for a, b in dg] + [one, gx, gy, zero, zero, zero]
         cols_y = [M[1, 0] * a + M[1, 1] * b for a, b in dg] + [zero, zero, zero, one, gx, gy]
-        J = np.concatenate([np.stack(cols_x, axis=1), np.stack(cols_y, axis=1)])
-        return J * np.concatenate([self.sw, self.sw])[:, None]
+        return np.concatenate([np.stack(cols_x, axis=1), np.stack(cols_y, axis=1)])
 
     def start(self) -> FloatArray:
         """The linear start: the affine map, then distortion terms and an affine
@@ -452,6 +478,8 @@ def _fit_radial_map(
         -sol.fun,
         np.tile(prob.sw, 2),
         prob.os,
+        prob,
+        theta,
     )
 
 
