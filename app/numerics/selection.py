@@ -6,7 +6,9 @@ small plates and 10 folds on large ones). The best candidate has the lowest
 cross-validated forward s_R. Another candidate counts as tied with it when their
 difference is within the cross-validation's own standard error — the paired
 difference of the per-node squared errors, whose mean must exceed its standard
-error for the best to count as better. On a plate read at least three times, tied
+error for the best to count as better. On a plate with missing nodes both count the
+noise a candidate's global part carries there (:mod:`.gaps`), which held-out nodes,
+predicted from every side, never show. On a plate read at least three times, tied
 candidates are then judged against held-out repetitions at full density
 (:func:`.crossval.repetition_errors`), which node folds cannot do for a residual
 map — and so, with them, each tied candidate's alternatives that differ from it
@@ -44,6 +46,7 @@ from .crossval import (
     scheme,
 )
 from .errors import CalibrationError, ParameterError
+from .gaps import missing_node_noise
 from .lattice import NodeData
 from .methods import fit_model
 from .models.base import BoolArray
@@ -52,6 +55,7 @@ from .plate import Measurement
 from .poly import FloatArray
 from .report import UM_PER_MM, figures
 from .scope import shared_results
+from .uncertainty import device_scale, reading_noise
 
 SPEED_POINTS = 50_000
 MAX_CANDIDATES = 64
@@ -72,7 +76,10 @@ MAX_REPETITION_CHECKS = 8
 DISPUTED_SHARE = 0.02
 TIE_RULE = (
     "tied with the best when the mean paired difference of squared held-out errors "
-    "is within its standard error; among tied candidates, on a plate read at least "
+    "is within its standard error (on a plate with missing nodes the errors of each "
+    "candidate gain the noise its global part carries there beyond its mean at the "
+    "measured nodes, averaged over the lattice, missing_nodes, and the best is the "
+    "lowest of those); among tied candidates, on a plate read at least "
     "three times, the lowest error against held-out repetitions (fitted at full "
     "density on the others, the 8 tied candidates of lowest held-out error and "
     "their alternatives differing only in the residual map, the 2 % of nodes where "
@@ -255,7 +262,8 @@ def _selection(
             row, cv = _evaluate(p, data)
         rows_out.append({**row, "index": i, "complexity": complexity(p, n)})
         cvs.append(cv)
-    best = _best(rows_out, cvs, _tie_break(measurement, resolved, rows_out))
+    gaps = _missing_node_terms(measurement, data, resolved, rows_out)
+    best = _best(rows_out, cvs, _tie_break(measurement, resolved, rows_out), gaps)
     table: dict[str, Any] = {
         "scheme": scheme(n),
         "nodes": n,
@@ -462,17 +470,50 @@ def _within_se(d: FloatArray, scale: float) -> bool:
     return mean <= float(d.std(ddof=1)) / math.sqrt(d.size) or mean <= ROUNDING * scale
 
 
+def _missing_node_terms(
+    measurement: Measurement,
+    data: NodeData,
+    resolved: list[FitParams],
+    rows: list[dict[str, Any]],
+) -> list[float]:
+    """Per candidate, the squared error (µm²) its global part adds at the plate's
+    missing nodes (:func:`.gaps.missing_node_noise`), recorded in its row; all 0 on a
+    complete plate."""
+    missing = int((~data.valid).sum())
+    if missing == 0:
+        return [0.0] * len(resolved)
+    noise_mm2 = device_scale(data) ** 2 @ reading_noise(measurement, data).variance
+    noise_um2 = noise_mm2 * UM_PER_MM**2
+    out = []
+    for p, row in zip(resolved, rows, strict=True):
+        term = missing_node_noise(data, p, noise_um2) if row.get("cv") is not None else 0.0
+        if row.get("cv") is not None:
+            row["missing_nodes"] = {"nodes": missing, "noise_um": math.sqrt(term)}
+        out.append(term)
+    return out
+
+
 def _best(
-    rows: list[dict[str, Any]], cvs: list[CrossValidation | None], tie_break: TieBreak
+    rows: list[dict[str, Any]],
+    cvs: list[CrossValidation | None],
+    tie_break: TieBreak,
+    missing: list[float],
 ) -> int | None:
+    """The lowest candidate by its mean squared held-out error plus its term at the
+    missing nodes (``missing``), every candidate within the standard error of its
+    paired difference from it tied, and the tie broken by ``tie_break``."""
     ok = [i for i, cv in enumerate(cvs) if cv is not None and _finite_cv(rows[i])]
     if not ok:
         return None
-    lowest = min(ok, key=lambda i: (rows[i]["cv"]["forward"]["s_R"], i))
+
+    def score(i: int) -> float:
+        return float(np.mean(cvs[i].squared_forward)) + missing[i]  # type: ignore[union-attr]
+
+    lowest = min(ok, key=lambda i: (score(i), rows[i]["cv"]["forward"]["s_R"], i))
     best_sq = cvs[lowest].squared_forward  # type: ignore[union-attr]
     tied = []
     for i in ok:
-        d = cvs[i].squared_forward - best_sq  # type: ignore[union-attr]
+        d = cvs[i].squared_forward - best_sq + (missing[i] - missing[lowest])  # type: ignore[union-attr]
         tie = i == lowest or _within_se(d, float(np.mean(best_sq)))
         rows[i]["tied_with_best"] = bool(tie)
         if tie:

@@ -105,6 +105,7 @@ from .crossval import (
     projection_residuals,
 )
 from .errors import CalibrationError
+from .gaps import missing_node_leverage
 from .lattice import Lattice, NodeData
 from .models import CalibrationModel
 from .models.combined import CombinedModel
@@ -579,6 +580,7 @@ def uncertainty_of(
         for k, view in enumerate(_radial_views(model, data, params, noise_x, noise_dev)):
             if view is not None:
                 nested[k], explained[k] = view.error2, view.at_nodes
+    gap_leverage = missing_node_leverage(data, params)
     maps: list[UncertaintyMap] = []
     info: dict[str, Any] = {}
     for k, (name, noise, h, cv_res) in enumerate(
@@ -622,9 +624,13 @@ def uncertainty_of(
         table = np.full((*data.shape, 2), np.nan)
         table[rows, cols] = node
         valid = data.valid
-        for c in range(2):
-            if not valid.all():
+        if not valid.all():
+            for c in range(2):
                 table[..., c] = harmonic_fill(table[..., c], valid)
+            # A missing node: its neighbours' figures, and the noise the global part
+            # carries there beyond theirs (a polynomial's missing corner: many times).
+            extra = np.maximum(0.0, gap_leverage[0] - gap_leverage[1]) * noise.mean(axis=0)
+            table[~valid] = np.sqrt(table[~valid] ** 2 + extra)
         maps.append(UncertaintyMap(data.lattice, table))
         scale = UM_PER_MM if name == "forward" else 1.0
         info[name] = {
