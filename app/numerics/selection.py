@@ -482,8 +482,11 @@ def _missing_node_terms(
     missing = int((~data.valid).sum())
     if missing == 0:
         return [0.0] * len(resolved)
-    noise_mm2 = device_scale(data) ** 2 @ reading_noise(measurement, data).variance
-    noise_um2 = noise_mm2 * UM_PER_MM**2
+    try:
+        noise_mm2 = device_scale(data) ** 2 @ reading_noise(measurement, data).variance
+    except CalibrationError:  # no noise estimate (too few nodes): nothing to add
+        return [0.0] * len(resolved)
+    noise_um2 = np.where(np.isfinite(noise_mm2), noise_mm2, 0.0) * UM_PER_MM**2
     out = []
     for p, row in zip(resolved, rows, strict=True):
         term = missing_node_noise(data, p, noise_um2) if row.get("cv") is not None else 0.0

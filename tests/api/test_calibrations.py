@@ -9,6 +9,7 @@ from fastapi.testclient import TestClient
 from app.numerics.fit import fit
 from app.numerics.params import FitParams
 from app.numerics.report import drift
+from app.numerics.selection import selection_table
 from tests.conftest import ADMIN, Keys, make_device, simulated, table_counts, upload
 
 
@@ -163,6 +164,34 @@ def test_selection_table(client: TestClient, keys: Keys, database_url: str) -> N
     assert table["device"] == device and table["grid_id"] == grid
     assert table["best"] is not None
     assert table_counts(database_url) == before
+    assert all("missing_nodes" not in row for row in table["candidates"])
+
+
+def test_selection_on_a_plate_with_missing_nodes(client: TestClient, keys: Keys) -> None:
+    """Each candidate's row carries the noise its global part carries at the plate's
+    missing nodes, the term the selection adds to its held-out figure — as the core
+    computes it for the same plate."""
+    device = make_device(client)
+    measurement = simulated(rows=11, cols=11, missing_corner=True)
+    grid = upload(client, device, measurement, params={"fit": "false"})["grid"]["id"]
+    candidates = [{"method": "poly", "degree": d} for d in (2, 5)] + [{"method": "interp"}]
+    r = client.post(
+        f"/v1/devices/{device}/selection",
+        json={"grid_id": grid, "candidates": candidates},
+        headers=keys.operator,
+    )
+    assert r.status_code == 200, r.text
+    got = {row["label"]: row["missing_nodes"] for row in r.json()["candidates"]}
+    want = {
+        row["label"]: row["missing_nodes"]
+        for row in selection_table(measurement, FitParams(method="auto"), candidates)["candidates"]
+    }
+    assert got.keys() == want.keys()
+    for label, term in got.items():
+        assert term["nodes"] == want[label]["nodes"] == 3  # the missing corner's
+        assert term["noise_um"] == pytest.approx(want[label]["noise_um"], rel=1e-9)
+    assert got["poly degree 5"]["noise_um"] > got["poly degree 2"]["noise_um"] > 0.0
+    assert got["interp"]["noise_um"] == 0.0
 
 
 def test_plots_and_etags(client: TestClient, keys: Keys) -> None:
