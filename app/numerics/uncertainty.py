@@ -907,8 +907,13 @@ def _systematic(
 
 
 #: The plate-wide excess of the held-out residuals over their noise counts as a model
-#: error beyond this many of its standard errors.
-PLATE_EXCESS_Z = 1.0
+#: error beyond this many of its standard errors. The mean square's standard error,
+#: σ²√(2/n), is more than twice a lens model's noise term σ²h̄ (13 parameters on 117
+#: nodes: 0.13σ² against 0.06σ²), so an excess counted beyond one standard error put an
+#: exact lens model read five times outside 0.6–1.6 on 6 of 30 noise draws (5 × 7 and
+#: 9 × 13), beyond two on 2–3; a smooth misfit the nested views resolve far finer, and
+#: on the independent families nothing was lost (203 → 204 of 224).
+PLATE_EXCESS_Z = 2.0
 
 
 def _plate_excess(cv_res: FloatArray, noise_var: FloatArray, noise_dof: FloatArray) -> FloatArray:

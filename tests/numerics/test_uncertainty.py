@@ -805,10 +805,14 @@ def test_an_exact_polynomial_read_once_states_no_model_error_from_its_noise(monk
     np.testing.assert_allclose(info["forward"]["noise"], [1.0, 1.0], rtol=0.12)
     rms, within = _ratio(model, device, plate)
     assert 0.8 <= rms <= 1.25 and within >= 0.9
-    # The smallest estimate alone, as before: the noise read low, the rest a model error.
+    # The smallest estimate alone, as before: the noise read low, and with the plate-wide
+    # excess counted beyond one standard error (as before 2026-12-25 06:20) the rest came
+    # back as a model error.
     monkeypatch.setattr(unc, "NOISE_POOL_Z", 0.0)
     low = fit(sim.measurement, FitParams(method="poly", degree=4)).model
     assert min(low.uncertainty.info["forward"]["noise"]) < 0.9
+    monkeypatch.setattr(unc, "PLATE_EXCESS_Z", 1.0)
+    low = fit(sim.measurement, FitParams(method="poly", degree=4)).model
     assert _ratio(low, device, plate)[0] < 0.7
 
 
@@ -986,3 +990,30 @@ def test_a_coarse_fisheyes_misfit_between_the_nodes_is_in_the_uncertainty(monkey
     monkeypatch.setattr(unc, "_radial_views", lambda *args: (None, None))
     without = [_ratio(fit(s.measurement, params).model, device, plate)[0] for s in sims]
     assert float(np.median(without)) > 1.6
+
+
+def test_an_exact_lens_models_noise_draws_are_rarely_over_stated(monkeypatch) -> None:
+    """Brown–Conrady itself (the inverse map of the simulator's lens is the model) on
+    5 × 7 nodes read five times, 30 noise draws: the RMS of error / uncertainty of the
+    inverse is outside 0.6–1.6 on 2 (6 when the plate-wide excess counted beyond one
+    standard error, which is twice the model's noise term here)."""
+    plate = camera_plate(5, 7)
+    device = SimulatedDevice.camera_lens("brown-mild", plate)
+    params = FitParams(method="radial", radial_terms=3, tangential=True, outliers="keep")
+    xy = points_on_plate(plate, 5_000, seed=3)
+    uv = device.distort(xy)
+    sims = [
+        simulate_plate(plate, device, repetitions=5, noise_um=1.0, seed=500 + s) for s in range(30)
+    ]
+
+    def outside() -> int:
+        count = 0
+        for sim in sims:
+            res = fit(sim.measurement, params).model.inverse(xy, uncertainty=True)
+            rms = float(np.sqrt(np.mean(((res.points - uv) / res.uncertainty) ** 2)))
+            count += not 0.6 <= rms <= 1.6
+        return count
+
+    assert outside() <= 3
+    monkeypatch.setattr(unc, "PLATE_EXCESS_Z", 1.0)
+    assert outside() >= 5
