@@ -1437,6 +1437,7 @@ def _leave_out(data: NodeData, params: FitParams) -> _LeaveOut:
     return _LeaveOut(q, projection_residuals(q, X * sw[:, None]), sw, 1.0, U.shape[0])
 
 
+@lru_cache(maxsize=256)  # scipy's F quantile costs 0.2 ms; a fit asks 3 times
 def threshold(n: int) -> float:
     """t above which a node is misplaced: P(2·F(2, n) > t) = ALPHA / n.
 
