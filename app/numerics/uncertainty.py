@@ -763,8 +763,8 @@ def _nested_radial(
     A lens whose radial profile the polynomial in r² cannot follow (an equidistant
     fisheye's arctangent) leaves a residual that oscillates along the radius, below a
     node's noise and changing sign from node to node, and largest between the radii the
-    nodes sample: on a 5 × 7 plate twice what held-out nodes show (the fit bends to the
-    nodes). The richer radial polynomial follows it with few extra parameters, at the
+    nodes sample: on a 5 × 7 plate twice the fit's residuals at the nodes (the fit bends
+    to them). The richer radial polynomial follows it with few extra parameters, at the
     nodes and between them."""
     n = inputs.shape[0]
     try:
@@ -781,7 +781,8 @@ def _nested_radial(
         white = np.where(flat > 0, fit.output_scale / np.sqrt(flat), 0.0)
     residuals = (outputs - fit.map(inputs)) / fit.output_scale
     b = np.concatenate([residuals[:, 0], residuals[:, 1]]) * white
-    design = fit.design_at(inputs, k) * white[:, None]
+    raw = fit.design_at(inputs, k)
+    design = raw * white[:, None]
     u_own, own = _orthonormal_factor(design[:, :p])
     u_rich, richer = _orthonormal_factor(design)
     # The extra terms' share: the richer fit's explained energy beyond the calibration's.
@@ -797,7 +798,7 @@ def _nested_radial(
     # Nested least squares: the difference's noise is the difference of the variances.
     var = np.sum((at @ richer) ** 2, axis=1) - np.sum((at[:, :p] @ own) ** 2, axis=1)
     excess = (np.maximum(0.0, diff**2 - var) * fit.output_scale**2).reshape(2, n, s)
-    at_nodes = (design / np.where(white > 0, white, 1.0)[:, None]) @ coef * fit.output_scale
+    at_nodes = raw @ coef * fit.output_scale
     return NestedView(excess.mean(axis=2).T, at_nodes.reshape(2, n).T)
 
 
