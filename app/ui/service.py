@@ -647,6 +647,9 @@ class SelectionRow:
     repetition_nodes: int | None = None
     #: Checked as another residual map of this tied candidate (not tied itself).
     map_alternative_of: str | None = None
+    #: The noise its global part carries at the plate's missing nodes (µm, the term the
+    #: selection adds to its held-out figure); None on a complete plate.
+    missing_noise_um: float | None = None
 
 
 @dataclass(frozen=True)
@@ -666,6 +669,11 @@ class SelectionView:
     def repetition_check(self) -> bool:
         """Whether the repetitions broke a tie (a column of their s_R is shown)."""
         return any(row.repetition_s_r is not None for row in self.rows)
+
+    @property
+    def missing_nodes(self) -> bool:
+        """Whether the plate had missing nodes (a column of the candidates' term there)."""
+        return any(row.missing_noise_um is not None for row in self.rows)
 
     @property
     def repetition_nodes(self) -> int | None:
@@ -724,6 +732,7 @@ def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
                 repetition_s_r=repetition_s_r,
                 repetition_nodes=repetition_nodes,
                 map_alternative_of=alternative_of,
+                missing_noise_um=_number((item.get("missing_nodes") or {}).get("noise_um")),
             )
         )
     inverse = table.get("inverse")

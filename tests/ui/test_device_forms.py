@@ -492,6 +492,41 @@ def test_held_out_repetitions_that_broke_a_tie_are_a_column_of_the_selection_tab
     assert f"a candidate is {table['tie_rule']}." in page  # the rule it refers to
 
 
+def test_the_noise_at_missing_nodes_is_a_column_of_the_selection_table(
+    browsers: Browsers, client: TestClient
+) -> None:
+    """A 11 × 11 scanner plate without its corner, read once: each candidate's term at
+    the missing nodes, as the report has it, beside the tie, and a sentence saying what
+    it is; a complete plate has neither."""
+    plate = Plate(11, 11, 10.0, 10.0)
+    film = SimulatedDevice.film_scanner(plate)
+    device = make_device(client, {"method": "auto"}, unit="counts")
+    worn = simulate_plate(plate, film, repetitions=1, seed=0, missing_corner=True)
+    upload(client, device, worn.measurement)
+    table = api(client, f"/v1/devices/{device}/calibrations/1")["report"]["selection"]
+    page = browsers.reader.get(f"/ui/devices/{device}/calibrations/1").text
+    section = re.search(
+        r'<table class="list selection" id="selection-table">.*?</table>', page, re.S
+    )
+    assert section
+    heads = re.findall(r'<th scope="col"[^>]*>(.*?)</th>', section.group(0))
+    assert heads[heads.index("tied with the best") + 1] == "noise at the missing nodes (µm)"
+    cells = re.findall(
+        r'<th scope="row">([^<]+).*?<td class="n missing-nodes">([^<]*)</td>',
+        section.group(0),
+        re.S,
+    )
+    assert [label.strip() for label, _ in cells] == [c["label"] for c in table["candidates"]]
+    for (_, cell), candidate in zip(cells, table["candidates"], strict=True):
+        term = candidate.get("missing_nodes")
+        assert cell == (f"{term['noise_um']:.3f}" if term else "—"), candidate["label"]
+    assert '<p id="selection-missing-nodes">This plate has missing nodes' in page
+    other = make_device(client, {"method": "auto"}, unit="counts")
+    upload(client, other, simulate_plate(plate, film, repetitions=1, seed=0).measurement)
+    page = browsers.reader.get(f"/ui/devices/{other}/calibrations/1").text
+    assert "missing-nodes" not in page and "noise at the missing nodes" not in page
+
+
 # ----------------------------------------------------------------------------- stability digits
 
 
