@@ -699,6 +699,12 @@ def _repetition_check(item: Mapping[str, Any]) -> tuple[float | None, int | None
     return _number(check.get("s_R")), counted, of if isinstance(of, str) else None
 
 
+def _missing_noise(item: Mapping[str, Any]) -> float | None:
+    """A candidate's ``missing_nodes.noise_um`` (µm); None on a complete plate."""
+    term = item.get("missing_nodes")
+    return _number(term.get("noise_um")) if isinstance(term, Mapping) else None
+
+
 def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
     """``report.selection`` (calibrations fitted with method ``auto``) as a table, in the
     order the candidates were tried; None for any other calibration."""
@@ -732,7 +738,7 @@ def selection_view(report: Mapping[str, Any]) -> SelectionView | None:
                 repetition_s_r=repetition_s_r,
                 repetition_nodes=repetition_nodes,
                 map_alternative_of=alternative_of,
-                missing_noise_um=_number((item.get("missing_nodes") or {}).get("noise_um")),
+                missing_noise_um=_missing_noise(item),
             )
         )
     inverse = table.get("inverse")
