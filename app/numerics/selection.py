@@ -489,8 +489,9 @@ def _missing_node_terms(
     noise_um2 = np.where(np.isfinite(noise_mm2), noise_mm2, 0.0) * UM_PER_MM**2
     out = []
     for p, row in zip(resolved, rows, strict=True):
-        term = missing_node_noise(data, p, noise_um2) if row.get("cv") is not None else 0.0
-        if row.get("cv") is not None:
+        term = 0.0
+        if row.get("cv") is not None:  # evaluated: the others are never chosen
+            term = missing_node_noise(data, p, noise_um2)
             row["missing_nodes"] = {"nodes": missing, "noise_um": math.sqrt(term)}
         out.append(term)
     return out

@@ -232,18 +232,7 @@ class RadialFit:
         design of the linearised fit with more radial terms, anywhere on the plate."""
         prob = self.problem
         d0 = (np.asarray(points, dtype=np.float64) - prob.c0) / prob.scale
-        J = prob.jacobian_at(self.theta, d0)
-        if not extra_terms:
-            return J
-        rp = prob.rp(self.theta)
-        dx, dy = d0[:, 0] - rp[0], d0[:, 1] - rp[1]
-        r2 = dx * dx + dy * dy
-        M = rp[9:15].reshape(2, 3)[:, 1:]
-        extra = []
-        for j in range(prob.terms + 1, prob.terms + 1 + extra_terms):
-            a, b = dx * r2**j, dy * r2**j
-            extra.append(np.concatenate([M[0, 0] * a + M[0, 1] * b, M[1, 0] * a + M[1, 1] * b]))
-        return np.hstack([J, np.stack(extra, axis=1)])
+        return prob.jacobian_at(self.theta, d0, extra_terms)
 
 
 class _Problem:
@@ -302,8 +291,9 @@ class _Problem:
         J = self.jacobian_at(theta, self.d0)
         return J * np.concatenate([self.sw, self.sw])[:, None]
 
-    def jacobian_at(self, theta: FloatArray, d0: FloatArray) -> FloatArray:
-        """(2N, p) unweighted ∂output/∂θ at normalised inputs ``d0`` (x rows, then y)."""
+    def jacobian_at(self, theta: FloatArray, d0: FloatArray, extra_terms: int = 0) -> FloatArray:
+        """(2N, p + extra_terms) unweighted ∂output/∂θ at normalised inputs ``d0`` (x
+        rows, then y), then ∂output/∂k for ``extra_terms`` further radial coefficients."""
         rp = self.rp(theta)
         dx, dy = d0[:, 0] - rp[0], d0[:, 1] - rp[1]
         gx, gy = _distort(dx, dy, rp)
@@ -317,8 +307,14 @@ class _Problem:
         dg += [(dx * r2 ** (i + 1), dy * r2 ** (i + 1)) for i in range(self.terms)]
         if self.tangential:
             dg += [(2.0 * dx * dy, r2 + 2.0 * dy * dy), (r2 + 2.0 * dx * dx, 2.0 * dx * dy)]
+        more = [
+            (dx * r2 ** (i + 1), dy * r2 ** (i + 1))
+            for i in range(self.terms, self.terms + extra_terms)
+        ]
         cols_x = [M[0, 0] * a + M[0, 1] * b for a, b in dg] + [one, gx, gy, zero, zero, zero]
         cols_y = [M[1, 0] * a + M[1, 1] * b for a, b in dg] + [zero, zero, zero, one, gx, gy]
+        cols_x += [M[0, 0] * a + M[0, 1] * b for a, b in more]
+        cols_y += [M[1, 0] * a + M[1, 1] * b for a, b in more]
         return np.concatenate([np.stack(cols_x, axis=1), np.stack(cols_y, axis=1)])
 
     def start(self) -> FloatArray:
