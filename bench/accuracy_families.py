@@ -30,10 +30,12 @@ scikit-image's polynomial of the best order by true error). Ratio = auto / best 
 
     .venv/bin/python bench/accuracy_families.py          # every family (about 2 minutes)
     .venv/bin/python bench/accuracy_families.py grf      # the cases whose name contains it
+    .venv/bin/python bench/accuracy_families.py --noise 0.2   # another noise level (µm)
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import datetime
 import math
@@ -223,14 +225,21 @@ def worn_plates(cases: list[am.Case]) -> list[am.Case]:
 
 
 def main() -> None:
-    only = sys.argv[1] if len(sys.argv) > 1 else ""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("only", nargs="?", default="", help="cases whose name contains it")
+    parser.add_argument("--noise", type=float, default=am.NOISE_UM, help="µm per coordinate")
+    args = parser.parse_args()
+    only, am.NOISE_UM = args.only, args.noise
     warnings.simplefilter("ignore")
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(
         f"# bench/accuracy_families.py, {now}, {platform.processor() or platform.machine()}, "
         f"Python {platform.python_version()}, numpy {np.__version__}"
     )
-    print("# RMS µm at 20 000 random points; ratio = auto / best peer (forward, inverse)")
+    print(
+        f"# noise {am.NOISE_UM} µm per coordinate; RMS µm at 20 000 random points; "
+        "ratio = auto / best peer (forward, inverse)"
+    )
     print(
         f"| {'case':<22} | ℓ | {'best peer':<12} | {'fwd':>6} | {'inv':>6} | "
         f"{'auto picks':<22} | {'fwd':>6} | {'inv':>6} | ratio fwd | ratio inv |"

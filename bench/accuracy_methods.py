@@ -30,6 +30,7 @@ The noise floor printed is the noise of the node means the fits see, in R:
     .venv/bin/python bench/accuracy_methods.py            # summary tables
     .venv/bin/python bench/accuracy_methods.py --full     # also every method on every case
     .venv/bin/python bench/accuracy_methods.py --quick    # coarse and medium plates only
+    .venv/bin/python bench/accuracy_methods.py --noise 0.2  # another noise level (µm)
 """
 
 from __future__ import annotations
@@ -511,7 +512,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--full", action="store_true", help="every method on every case")
     ap.add_argument("--quick", action="store_true", help="coarse and medium plates only")
+    ap.add_argument("--noise", type=float, default=NOISE_UM, help="µm per coordinate")
     args = ap.parse_args()
+    global NOISE_UM
+    NOISE_UM = args.noise
     warnings.simplefilter("ignore")
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(

@@ -19,6 +19,7 @@
     .venv/bin/python bench/accuracy_uncertainty.py            # about two minutes
     .venv/bin/python bench/accuracy_uncertainty.py --plates 1000
     .venv/bin/python bench/accuracy_uncertainty.py --families # about six minutes more
+    .venv/bin/python bench/accuracy_uncertainty.py --families-only --noise 0.2
 """
 
 from __future__ import annotations
@@ -174,7 +175,7 @@ def _ratios(model: Any, device: Any, plate: Plate, seed: int) -> list[tuple[floa
     return out
 
 
-def family_rows(draws: int) -> list[str]:
+def family_rows(draws: int, noise_um: float = 1.0) -> list[str]:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import accuracy_families as af
     import accuracy_methods as am
@@ -188,7 +189,7 @@ def family_rows(draws: int) -> list[str]:
                 case.plate,
                 case.device,
                 repetitions=case.repetitions,
-                noise_um=1.0,
+                noise_um=noise_um,
                 seed=case.seed + 100 * draw,
                 **(holes if case.holes else {}),  # type: ignore[arg-type]
             )
@@ -211,7 +212,15 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="plates per calibration case")
     ap.add_argument("--plates", type=int, default=200, help="clean plates for the false-alarm rate")
     ap.add_argument("--families", action="store_true", help="also auto on every families case")
+    ap.add_argument("--families-only", action="store_true", help="only the families' rows")
+    ap.add_argument("--noise", type=float, default=1.0, help="the families' noise, µm")
     args = ap.parse_args()
+    if args.families_only:
+        print(f"# families, noise {args.noise} µm per coordinate (forward, inverse: ", end="")
+        print("RMS of error / uncertainty, within 2.5σ):")
+        for line in family_rows(2, args.noise):
+            print(line, flush=True)
+        return
     now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     py = platform.python_version()
     print(f"# bench/accuracy_uncertainty.py, {now}, {platform.machine()}, Python {py}")
@@ -236,7 +245,7 @@ def main() -> None:
     if args.families:
         print()
         print("independent families (forward, inverse: RMS of error / uncertainty, within 2.5σ):")
-        for line in family_rows(2):
+        for line in family_rows(2, args.noise):
             print(line, flush=True)
 
 

@@ -550,6 +550,15 @@ def _outliers(pages: Pages, cert: Certificate) -> None:
         pages.paragraph("None found.", BODY, INK)
     else:
         pages.paragraph("Not tested (fitted before the test existed).", BODY, INK)
+    misfit = [n for n in test.get("local_misfit") or [] if isinstance(n, Mapping)]
+    if misfit:
+        nodes = ", ".join(f"({n.get('row')}, {n.get('col')})" for n in misfit)
+        pages.paragraph(
+            f"{len(misfit)} neighbouring nodes stood out together, a local misfit of the "
+            f"model rather than misplaced crosses, and were kept in the fit: {nodes}.",
+            BODY,
+            INK,
+        )
     if mode and mode != "keep":
         pages.paragraph(
             "A node is misplaced when its held-out residual is incompatible with the noise: "

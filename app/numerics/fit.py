@@ -31,6 +31,7 @@ from .selection import select
 from .stability import linnik_test
 from .uncertainty import (
     ALPHA,
+    MISFIT_GROUP,
     Outlier,
     find_outliers,
     held_out_reading_error2,
@@ -149,6 +150,7 @@ def _fit(
             raise EstimationError("auto: no candidate method could be fitted on this plate")
         params = params.replace(**best["params"])
     outliers: list[Outlier] = []
+    misfit: list[tuple[int, int]] = []
     n_nodes = int(data.valid.sum())
     outlier_cap = int(params.max_outlier_fraction * n_nodes) + 1
     tester = reference_params(params, data)
@@ -160,9 +162,9 @@ def _fit(
         cv = _cross_validate(data, params)
     if params.outliers != "keep" and not isinstance(cv, CalibrationError):
         try:
-            outliers, cleaned, cleaned_cv = find_outliers(data, tester, outlier_cap)
+            outliers, cleaned, cleaned_cv, misfit = find_outliers(data, tester, outlier_cap)
         except CalibrationError:  # the reference cannot be fitted: nothing to test with
-            outliers = []
+            outliers, misfit = [], []
         if outliers and params.outliers == "reject":
             data = cleaned
             # The test's last cross-validation is the calibration's own when the
@@ -201,10 +203,20 @@ def _fit(
         "or radial model, else the highest polynomial ≤ 5 the plate supports), less their "
         "smooth trend, times √(1 − leverage), standardised per coordinate by the larger of "
         "1.4826·MAD and the RMS without the largest 2 %; a node is misplaced when "
-        "P(χ²(2) > t) < false_alarm_rate / nodes; retested without the nodes found, in "
-        "rounds (those more than 2 steps from a worse one leave together and are then "
-        "judged again, one by one, by the fit without all of them), worst first",
+        "P(2·F(2, nodes) > t) < false_alarm_rate / nodes; retested without the nodes "
+        "found, in rounds (those more than 2 steps from a worse one leave together and "
+        "are then judged again, one by one, by the fit without all of them), worst first; "
+        f"nodes found in a group of {MISFIT_GROUP} or more neighbours (rows, columns or "
+        "diagonals) are a local misfit of the reference, not misplaced crosses: kept in "
+        "the fit and listed in local_misfit",
+        "local_misfit": [{"row": r, "col": c} for r, c in misfit],
     }
+    if misfit:
+        report["warnings"].append(
+            f"{len(misfit)} neighbouring nodes stand out together from the outlier test's "
+            f"reference ({_nodes_text(misfit)}): a local misfit of the model, not misplaced "
+            "crosses; kept in the fit"
+        )
     report["nodes"]["outlier"] = _outlier_mask(report, outliers)
     if model.uncertainty is not None:
         report["uncertainty"] = model.uncertainty.to_dict()
@@ -244,6 +256,12 @@ def _own_residuals(model: CalibrationModel, data: NodeData) -> Any:
     res = np.full((*data.shape, 2), np.nan)
     res[rows, cols] = U - model.inverse(X, exact=False).points
     return res / np.sqrt(max(1.0 - terms / rows.size, 0.05))
+
+
+def _nodes_text(nodes: list[tuple[int, int]], most: int = 6) -> str:
+    """ "(r, c), (r, c), …" of at most ``most`` nodes, then how many more."""
+    text = ", ".join(f"({r}, {c})" for r, c in nodes[:most])
+    return text + (f" and {len(nodes) - most} more" if len(nodes) > most else "")
 
 
 def _outlier_mask(report: dict[str, Any], outliers: list[Outlier]) -> list[list[bool]]:

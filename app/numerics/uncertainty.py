@@ -1515,6 +1515,34 @@ def _separated(nodes: IntArray, rows: IntArray, cols: IntArray) -> IntArray:
     return nodes[~near.any(axis=1)]
 
 
+#: Nodes found that form a group this large, each within one plate step (rows, columns
+#: or diagonals) of another, are a local misfit of the reference, not misplaced crosses.
+MISFIT_GROUP = 3
+
+
+def _misfit_groups(nodes: IntArray, rows: IntArray, cols: IntArray) -> IntArray:
+    """Those of ``nodes`` in a group of at least :data:`MISFIT_GROUP` neighbours (8-
+    connected on the lattice), in their order.
+
+    Misplaced crosses are independent accidents: three of them next to each other are
+    improbable (under 0.1 % of plates with three crosses on 260 nodes), where a model
+    that misses a feature about a plate step wide leaves a connected patch of nodes that
+    stand out together once the noise is low enough — the misfit of a lens model
+    around its centre, a random field's ripples in a corner of the plate. Left out,
+    they would also hide that misfit from the calibration's uncertainty.
+    """
+    r, c = rows[nodes], cols[nodes]
+    near = np.maximum(np.abs(r[:, None] - r[None, :]), np.abs(c[:, None] - c[None, :])) <= 1
+    group = np.arange(nodes.size)
+    for _ in range(nodes.size):  # label propagation: each node takes its group's least label
+        nxt = np.min(np.where(near, group[None, :], nodes.size), axis=1)
+        if np.array_equal(nxt, group):
+            break
+        group = nxt
+    sizes = np.bincount(group, minlength=nodes.size)
+    return nodes[sizes[group] >= MISFIT_GROUP]
+
+
 def _round_leverage(
     full: _LeaveOut, out: IntArray, data: NodeData, params: FitParams
 ) -> FloatArray:
@@ -1530,9 +1558,11 @@ def _round_leverage(
 
 def find_outliers(
     data: NodeData, params: FitParams, max_count: int
-) -> tuple[list[Outlier], NodeData, CrossValidation | None]:
-    """Misplaced crosses, worst first, with the data without them and the reference's
-    cross-validation (``params``) there (None when no node was left out).
+) -> tuple[list[Outlier], NodeData, CrossValidation | None, list[tuple[int, int]]]:
+    """Misplaced crosses, worst first, with the data without them, the reference's
+    cross-validation (``params``) there (None when no node was left out), and the
+    (row, col) of nodes that stood out as a group (:func:`_misfit_groups`): a local
+    misfit of the reference, kept in the data and not listed.
 
     The first round takes its held-out residuals from the reference's fit itself
     (:meth:`_LeaveOut.held_out`, the same as its cross-validation's). The test is
@@ -1596,6 +1626,11 @@ def find_outliers(
             break
         e, rows, cols = cv.forward, cv.rows, cv.cols
         leverage = _round_leverage(full, out, data, params)
+    misfit = _misfit_groups(out, rows0, cols0)
+    if misfit.size:
+        out = out[~np.isin(out, misfit)]
+        data = original.without(rows0[out], cols0[out])
+        cv = cross_validate(data, params) if out.size else None
     listed = sorted((int(k) for k in out), key=lambda k: -found[k][1])
     outliers = [
         Outlier(
@@ -1606,4 +1641,4 @@ def find_outliers(
         )
         for k in listed
     ]
-    return outliers, data, cv
+    return outliers, data, cv, [(int(rows0[k]), int(cols0[k])) for k in misfit]

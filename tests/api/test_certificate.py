@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import io
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from typing import Any
 
@@ -154,6 +154,20 @@ def test_the_same_record_gives_the_same_bytes_and_an_activation_a_new_etag(
     assert "applies (at=) nowhere now: later activations claim all of its time" in text
     v2 = client.get(f"/v1/devices/{device}/calibrations/2", headers=keys.reader).json()
     assert f"record as of {utc(v2['activated_at'])}" in text
+
+
+def test_a_local_misfit_kept_in_the_fit_is_stated(client: TestClient, certified: Certified) -> None:
+    """Nodes the misplaced-cross test found as a group are named as kept, not as crosses."""
+    with client.app.state.db.read_session() as session:  # type: ignore[attr-defined]
+        cert = certificate.gather(session, certified.device, 1)
+    misfit = [{"row": r, "col": c} for r, c in ((4, 5), (4, 6), (5, 5))]
+    test = {**cert.report["outlier_test"], "local_misfit": misfit}
+    text = text_of(certificate.render(replace(cert, report={**cert.report, "outlier_test": test})))
+    assert (
+        "Misplaced crosses None found. 3 neighbouring nodes stood out together, a local "
+        "misfit of the model rather than misplaced crosses, and were kept in the fit: (4, 5), "
+        "(4, 6), (5, 5)." in " ".join(text.split())  # lines wrapped as the page's width
+    )
 
 
 def test_a_rejected_calibration_is_certified_as_rejected(client: TestClient, keys: Keys) -> None:

@@ -403,7 +403,7 @@ def test_rounds_find_what_one_node_a_round_finds(sim, batched, confirmed, monkey
 
     monkeypatch.setattr(unc._Round, "put_back", spy)
     data = NodeData.of_measurement(sim.measurement)
-    found, cleaned, cv = unc.find_outliers(data, POLY5, 27)
+    found, cleaned, cv, _ = unc.find_outliers(data, POLY5, 27)
     listed = sorted((o.row, o.col) for o in found)
     assert listed == sorted(_one_a_round(data, POLY5, 27))
     assert bool(judged) == batched and (not judged or judged[0] == confirmed)
@@ -423,7 +423,7 @@ def test_crosses_that_reach_the_cap_together_are_confirmed_first(monkeypatch) ->
 
     monkeypatch.setattr(unc._Round, "put_back", spy)
     sim = _misplaced(11)
-    found, _, _ = unc.find_outliers(NodeData.of_measurement(sim.measurement), POLY5, 2)
+    found, _, _, _ = unc.find_outliers(NodeData.of_measurement(sim.measurement), POLY5, 2)
     assert judged == [2]
     truth = set(map(tuple, sim.outlier_nodes.tolist()))
     assert len(found) == 2 and {(o.row, o.col) for o in found} <= truth
@@ -734,6 +734,65 @@ def test_misplaced_crosses_on_a_fisheye_are_found() -> None:
         assert sorted((o["row"], o["col"]) for o in listed) == sorted(
             map(tuple, sim.outlier_nodes.tolist())
         )
+
+
+@pytest.mark.parametrize(
+    ("nodes", "grouped"),
+    [
+        ([(4, 4), (5, 5), (6, 6)], [(4, 4), (5, 5), (6, 6)]),  # a diagonal chain
+        ([(0, 0), (0, 1), (1, 0), (7, 7)], [(0, 0), (0, 1), (1, 0)]),  # an L and one apart
+        ([(2, 2), (2, 3), (5, 5), (5, 6)], []),  # two pairs
+        ([(1, 1), (1, 3), (1, 5)], []),  # two steps apart each
+        ([(3, 3), (3, 4), (3, 5), (3, 6), (9, 9)], [(3, 3), (3, 4), (3, 5), (3, 6)]),
+    ],
+)
+def test_misfit_groups_are_three_or_more_connected_nodes(nodes, grouped) -> None:
+    rows = np.array([r for r, _ in nodes] + [8, 0], dtype=np.int64)  # two more, not found
+    cols = np.array([c for _, c in nodes] + [0, 9], dtype=np.int64)
+    found = np.arange(len(nodes), dtype=np.int64)[::-1]  # worst first, any order
+    got = unc._misfit_groups(found, rows, cols)
+    assert sorted(zip(rows[got].tolist(), cols[got].tolist(), strict=True)) == sorted(grouped)
+    assert list(got) == [k for k in found if k in set(got)]  # in the order found
+
+
+def _low_noise_fisheye(outliers: int = 0, mode: str = "reject"):
+    """A 120° fisheye on 9 × 13 read five times with 0.3 µm noise, fitted by the lens
+    model of four radial terms, which misses it by ~2 µm in a ring a plate step around
+    its centre: the nodes there stand out from the noise as misplaced crosses would."""
+    plate = camera_plate(9, 13)
+    sim = simulate_plate(
+        plate, Fisheye(plate, 120.0), repetitions=5, noise_um=0.3, seed=2,
+        outliers=outliers, outlier_um=40.0,
+    )  # fmt: skip
+    return sim, fit(sim.measurement, FitParams(method="radial", radial_terms=4, outliers=mode))
+
+
+def test_a_lens_models_misfit_around_its_centre_is_not_a_group_of_crosses() -> None:
+    sim, result = _low_noise_fisheye()
+    report = result.report
+    misfit = {(n["row"], n["col"]) for n in report["outlier_test"]["local_misfit"]}
+    assert report["outliers"] == [] and len(misfit) == 6
+    # the ring around the node nearest the distortion centre (4, 6)
+    assert all(max(abs(r - 4), abs(c - 6)) == 1 for r, c in misfit)
+    assert any(
+        w.startswith("6 neighbouring nodes stand out together from the outlier test's reference (")
+        and w.endswith("): a local misfit of the model, not misplaced crosses; kept in the fit")
+        for w in report["warnings"]
+    )
+    # kept in the fit: the calibration is the one with the test off
+    keep = fit(sim.measurement, FitParams(method="radial", radial_terms=4, outliers="keep"))
+    for part in ("x", "y"):
+        assert_allclose(
+            np.array(report["forward"]["residuals"][part], dtype=float),
+            np.array(keep.report["forward"]["residuals"][part], dtype=float),
+        )
+    assert "local_misfit" in keep.report["outlier_test"]
+
+
+def test_crosses_are_found_beside_a_lens_models_misfit() -> None:
+    sim, result = _low_noise_fisheye(outliers=2)
+    listed = sorted((o["row"], o["col"]) for o in result.report["outliers"])
+    assert listed == sorted(map(tuple, sim.outlier_nodes.tolist()))
 
 
 def test_the_equaliser_is_the_local_slope_over_the_mean() -> None:
