@@ -509,12 +509,12 @@ def print_full(results: list[CaseResult]) -> None:
 
 
 def main() -> None:
+    global NOISE_UM
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--full", action="store_true", help="every method on every case")
     ap.add_argument("--quick", action="store_true", help="coarse and medium plates only")
     ap.add_argument("--noise", type=float, default=NOISE_UM, help="µm per coordinate")
     args = ap.parse_args()
-    global NOISE_UM
     NOISE_UM = args.noise
     warnings.simplefilter("ignore")
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")

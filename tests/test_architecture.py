@@ -113,3 +113,10 @@ def test_a_relative_import_inside_the_package_stays_inside() -> None:
         for _line, name in imported("from . import poly", "app.numerics.models", is_package=True)
     }
     assert names == {"app.numerics.models", "app.numerics.models.poly"}
+
+
+@pytest.mark.parametrize("script", sorted((ROOT / "bench").glob("*.py")), ids=lambda p: p.name)
+def test_bench_scripts_compile(script: Path) -> None:
+    """The benchmarks are not run by the suite; a script that does not even compile (a
+    name used before its ``global`` declaration) would only show when someone runs it."""
+    compile(script.read_text(encoding="utf-8"), str(script), "exec")

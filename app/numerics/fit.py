@@ -22,6 +22,8 @@ from .errors import CalibrationError, EstimationError
 from .lattice import NodeData
 from .methods import fit_model, fit_model_timed
 from .models import CalibrationModel, PolynomialModel, RadialModel
+from .models.combined import CombinedModel
+from .models.radial import RadialMap
 from .params import FitParams
 from .plate import Measurement
 from .poly import CONDITION_WARN
@@ -244,17 +246,29 @@ def _cross_validate(data: NodeData, params: FitParams) -> CrossValidation | Cali
 
 
 def _own_residuals(model: CalibrationModel, data: NodeData) -> Any:
-    """(rows, cols, 2) inverse residuals of a fitted (not interpolating) model, device
-    units, scaled back to the noise they leave (÷ √(1 − terms/nodes)); else None."""
+    """(rows, cols, 2) inverse residuals of a fitted (not interpolating) model, or of a
+    combined model's fitted inverse base, device units, scaled back to the noise they
+    leave (÷ √(1 − terms/nodes)); else None.
+
+    A combined model's residual map passes through (or near) every node, but its base is
+    a least-squares fit: what that leaves is the noise and a distortion far smoother
+    than the one a low-degree polynomial leaves (a wide-angle lens on 5 × 7 nodes read
+    once with 0.2 µm noise: second differences of a quadratic's residuals read 4–6 µm)."""
+    U, X, _, rows, cols = data.flat()
     if isinstance(model, PolynomialModel):
         terms = model.inverse_poly.n_terms
+        fitted = model.inverse(X, exact=False).points
     elif isinstance(model, RadialModel):
         terms = model.inverse_map.n_params
+        fitted = model.inverse(X, exact=False).points
+    elif isinstance(model, CombinedModel):
+        base = model.inverse_base
+        terms = base.n_params if isinstance(base, RadialMap) else base.n_terms
+        fitted = base(X)
     else:
         return None
-    U, X, _, rows, cols = data.flat()
     res = np.full((*data.shape, 2), np.nan)
-    res[rows, cols] = U - model.inverse(X, exact=False).points
+    res[rows, cols] = U - fitted
     return res / np.sqrt(max(1.0 - terms / rows.size, 0.05))
 
 

@@ -112,6 +112,7 @@ from .models.combined import CombinedModel
 from .models.grid import GridModel
 from .models.radial import fit_radial_map
 from .models.residual import (
+    SPECTRAL_SHARE,
     PatchTable,
     ResidualTable,
     between_node_error2,
@@ -119,7 +120,8 @@ from .models.residual import (
     harmonic_fill,
     interpolant_error2,
 )
-from .models.thinplate import kept_noise, passes_every_node
+from .models.thinplate import MAX_NODES as TPS_MAX_NODES
+from .models.thinplate import kept_noise, passes_every_node, tps_table
 from .params import FitParams
 from .plate import Measurement
 from .poly import Window, fit_poly, weighted_basis
@@ -267,7 +269,12 @@ def pooled_noise(parts: tuple[tuple[FloatArray, FloatArray, str], ...]) -> Noise
         variance[c] = float(np.sum(n[keep] * v[keep]) / np.sum(n[keep]))
         dof[c] = float(n[keep].max())
         used += [parts[j][2] for j in np.flatnonzero(keep)]
-    return NoiseEstimate(variance, dof, " and ".join(dict.fromkeys(used)), tuple(parts))
+    return NoiseEstimate(variance, dof, _listed(list(dict.fromkeys(used))), tuple(parts))
+
+
+def _listed(names: list[str]) -> str:
+    """ "a", "a and b", "a, b and c"."""
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
 
 
 def reading_noise(
@@ -285,10 +292,33 @@ def reading_noise(
         var = measurement.variance[repeated] / counts[repeated][:, None]
         dof = float(np.sum(counts[repeated] - 1))
         return NoiseEstimate(np.nanmean(var, axis=0), np.full(2, dof), "repetitions")
-    parts = list(difference_noise(_low_degree_residuals(data)))
+    low = _low_degree_residuals(data)
+    parts = [(v, n, "second differences") for v, n in difference_noise(low)]
     if own_residuals is not None and np.nanmax(np.abs(own_residuals)) > 0:
-        parts += difference_noise(own_residuals)
-    return pooled_noise(tuple((v, n, "second differences") for v, n in parts))
+        parts += [(v, n, "second differences") for v, n in difference_noise(own_residuals)]
+    spectral = spectral_noise(low, data.valid)
+    if spectral is not None:
+        parts.append((*spectral, "the spectrum"))
+    return pooled_noise(tuple(parts))
+
+
+def spectral_noise(res: FloatArray, valid: BoolArray) -> tuple[FloatArray, FloatArray] | None:
+    """Noise variance (2,) and degrees of freedom (2,) of a (rows, cols, 2) residual grid
+    read off its spectrum (:meth:`.models.residual.GridSmoother.spectral_noise`): the
+    rough end of the smoother's eigenbasis, where white noise spreads evenly and a
+    smooth distortion puts little. Second differences take a smooth field's curvature
+    for noise — a random field 7 steps long, 5 µm, read once with 0.2 µm noise: 1.6 µm
+    — and the spectrum does not; None on a lattice too small for it."""
+    smoother = grid_smoother(*valid.shape)
+    out = []
+    for c in range(2):
+        filled = harmonic_fill(np.where(valid, res[..., c], 0.0), valid)
+        v = smoother.spectral_noise(filled, valid)
+        if v is None:
+            return None
+        out.append(v)
+    dof = SPECTRAL_SHARE * float(valid.sum())
+    return np.asarray(out), np.full(2, dof)
 
 
 def _low_degree_residuals(data: NodeData) -> FloatArray:
@@ -577,7 +607,9 @@ def uncertainty_of(
     # noisy, would otherwise be taken at their largest).
     explained: list[FloatArray | float] = [0.0, 0.0]
     if params.method == "radial":
-        for k, view in enumerate(_radial_views(model, data, params, noise_x, noise_dev)):
+        repeated = reading.source == "repetitions"
+        views = _radial_views(model, data, params, noise_x, noise_dev, repeated)
+        for k, view in enumerate(views):
             if view is not None:
                 nested[k], explained[k] = view.error2, view.at_nodes
     gap_leverage = missing_node_leverage(data, params)
@@ -615,8 +647,13 @@ def uncertainty_of(
             # of two steps, the map is used across one; the gap's error bounds it.
             bias2 = np.minimum(bias2, between[rows, cols])
         elif held_readings is not None:
-            # Any other residual map: held-out readings judge it at full density.
-            bias2 = np.minimum(bias2, np.maximum(0.0, held_readings[k] - noise * h))
+            # Any other residual map: held-out readings judge it at full density, at the
+            # nodes; a smoothing map's error between them is estimated apart.
+            at_nodes = np.maximum(0.0, held_readings[k] - noise * h)
+            between_map = _smoothing_map_between(model, name)
+            if between_map is not None:
+                at_nodes = at_nodes + between_map[rows, cols]
+            bias2 = np.minimum(bias2, at_nodes)
         # A map through every node carries a node's whole noise at the node but less
         # between the nodes, where the points are: its mean share there.
         share = between_noise_share(model)
@@ -650,6 +687,7 @@ def _radial_views(
     params: FitParams,
     noise_x: FloatArray,
     noise_dev: FloatArray,
+    repeated: bool,
 ) -> tuple[NestedView | None, NestedView | None]:
     """:func:`_nested_radial` of a radial calibration's forward and inverse maps, over
     each node's cell; an exact inverse takes the forward's through its slope."""
@@ -658,9 +696,10 @@ def _radial_views(
     # The forward map's inputs about a node: the cell's device readings.
     images = model.inverse(cells.reshape(-1, 2)).points.reshape(cells.shape)
     images = np.where(np.isfinite(images), images, U[:, None, :])
-    forward = _nested_radial(U, X, w, params, noise_x, images, "radial forward")
+    forward = _nested_radial(U, X, w, params, noise_x, images, repeated, "radial forward")
     if model.inverse_mode != "exact":
-        return forward, _nested_radial(X, U, w, params, noise_dev, cells, "radial inverse")
+        inverse = _nested_radial(X, U, w, params, noise_dev, cells, repeated, "radial inverse")
+        return forward, inverse
     if forward is None:
         return None, None
     # The exact inverse's misfit is the forward's m through its slope, −J⁻¹ m.
@@ -745,12 +784,17 @@ def _nested_radial(
     params: FitParams,
     noise: FloatArray,
     around: FloatArray,
+    repeated: bool,
     what: str,
 ) -> NestedView | None:
     """The squared model error of a radial map about each node as
     :data:`NESTED_RADIAL_TERMS` more radial terms see it; None where the plate leaves
     the richer fit fewer than :data:`NESTED_RADIAL_DOF` residuals per parameter, or the
-    fit fails.
+    fit fails. ``repeated``: ``noise`` is the repetitions' (else it was read off the
+    residuals and second differences, which the misfit itself inflates: the test and
+    the difference's noise variance then take the noise the richer fit leaves, as a
+    nested F test does — a 120° fisheye on 5 × 7 read once, 2.1–2.6 under-stated with
+    the pooled noise, whose energy 8.1 fell short of the bar of 9.7).
 
     The fit's residuals, whitened by their noise ``noise`` (n, 2), are fitted again by
     the linearised model with the extra radial coefficients. Where the extra terms'
@@ -786,7 +830,14 @@ def _nested_radial(
     u_own, own = _orthonormal_factor(design[:, :p])
     u_rich, richer = _orthonormal_factor(design)
     # The extra terms' share: the richer fit's explained energy beyond the calibration's.
-    energy = float(np.sum((u_rich.T @ b) ** 2) - np.sum((u_own.T @ b) ** 2))
+    explained = float(np.sum((u_rich.T @ b) ** 2))
+    energy = explained - float(np.sum((u_own.T @ b) ** 2))
+    # Read once, the noise comes from the residuals themselves, which the misfit
+    # inflates: judged by what the richer fit leaves (the nested F test) instead.
+    scale2 = 1.0
+    if not repeated:
+        scale2 = max(float(b @ b) - explained, 0.0) / max(2 * n - u_rich.shape[1], 1)
+        energy /= max(scale2, 1e-300)
     if energy <= k + NESTED_RADIAL_Z * math.sqrt(2.0 * k):
         return NestedView(np.zeros((n, 2)), np.zeros((n, 2)))
     # The calibration's residuals are (practically) orthogonal to its Jacobian: their
@@ -797,6 +848,7 @@ def _nested_radial(
     diff = at @ coef
     # Nested least squares: the difference's noise is the difference of the variances.
     var = np.sum((at @ richer) ** 2, axis=1) - np.sum((at[:, :p] @ own) ** 2, axis=1)
+    var = var * scale2
     excess = (np.maximum(0.0, diff**2 - var) * fit.output_scale**2).reshape(2, n, s)
     at_nodes = raw @ coef * fit.output_scale
     return NestedView(excess.mean(axis=2).T, at_nodes.reshape(2, n).T)
@@ -880,6 +932,35 @@ def _between_nodes(model: CalibrationModel, direction: str) -> FloatArray | None
     if isinstance(table, PatchTable):
         return interpolant_error2(table, model.lattice)
     return between_node_error2(table)
+
+
+def _smoothing_map_between(model: CalibrationModel, direction: str) -> FloatArray | None:
+    """(rows, cols, 2) squared error between the nodes of a combined model's smoothing
+    residual map: a spline's bicubic through its smoothed node values against the
+    thin-plate spline through the same values, a smoothing thin-plate map's patches
+    against the bicubic through its node values (:func:`.models.residual.
+    interpolant_error2`; two interpolants of the same values differ by about what
+    either misses); None for other models and above the thin-plate spline's size.
+
+    Held-out readings judge the map at the nodes only: at 0.2 µm noise the spline
+    through a film scanner's ripples (2.5 and 3.5 steps long) smooths next to nothing,
+    is right at the nodes and 0.3 µm off between them, and the map stated 0.05 µm."""
+    if not isinstance(model, CombinedModel) or model.interpolant not in ("spline", "tps-smooth"):
+        return None
+    table = model.forward_table if direction == "forward" else model.inverse_table
+    lattice = model.lattice
+    if not isinstance(table, PatchTable) or lattice.rows * lattice.cols > TPS_MAX_NODES:
+        return None
+    if model.interpolant == "tps-smooth":  # its patches are the thin-plate spline's
+        return interpolant_error2(table, lattice)
+    nodes = np.ascontiguousarray(lattice.nodes().reshape(-1, 2))
+    values = np.zeros_like(nodes)
+    table.add_to(lattice, nodes, values)
+    try:
+        other = tps_table(lattice, nodes, values)
+    except (CalibrationError, np.linalg.LinAlgError):
+        return None
+    return interpolant_error2(other, lattice)
 
 
 def _systematic(

@@ -543,6 +543,34 @@ def test_a_plate_read_once_pools_the_noise_of_the_fit_residuals() -> None:
     assert "the fit's residuals" in info["noise_source"]
 
 
+def test_the_spectrum_reads_the_noise_under_a_smooth_field_that_differences_do_not() -> None:
+    """A field of 5 µm that varies over about seven plate steps, on 17 × 17 nodes read
+    once with 0.2 µm noise: second differences take its curvature for noise (several
+    times too high), the rough end of the spectrum holds the noise alone; on pure noise
+    both read it."""
+    plate = Plate(17, 17, 10.0, 10.0)
+    x = plate.ideal_nodes() / 80.0  # ±1 over the plate
+    s, t = x[..., 0], x[..., 1]
+    field = 5e-3 * np.stack(
+        [np.sin(7.1 * s + 0.4) * np.cos(5.7 * t), np.cos(6.9 * t - 6.3 * s)], -1
+    )
+    valid = np.ones(plate.shape, dtype=bool)
+    valid[3, 5] = valid[16, 16] = False  # the figure is scaled to the nodes measured
+    rng = np.random.default_rng(4)
+    for signal, noise in ((field, 2e-4), (0.0 * field, 1e-3)):
+        res = signal + rng.normal(0.0, noise, field.shape)
+        res[~valid] = np.nan
+        spectral, dof = unc.spectral_noise(res, valid)
+        assert_allclose(np.sqrt(spectral), noise, rtol=0.15)
+        assert_allclose(dof, 0.75 * valid.sum())
+        differences = unc.difference_noise(res)
+        if signal is field:
+            assert all(np.sqrt(v).min() > 2 * noise for v, _ in differences)
+        else:
+            assert all(np.allclose(np.sqrt(v), noise, rtol=0.15) for v, _ in differences)
+    assert unc.spectral_noise(np.zeros((7, 9, 2)), np.ones((7, 9), dtype=bool)) is None
+
+
 def test_noise_estimates_that_agree_are_pooled_and_a_larger_one_is_left_out() -> None:
     """The smallest estimate and every one within 2 SE of its log ratio, weighted by
     degrees of freedom; the pooled dof the largest single one's."""
@@ -860,7 +888,7 @@ def test_an_exact_polynomial_read_once_states_no_model_error_from_its_noise(monk
     sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=9)  # type: ignore[arg-type]
     model = fit(sim.measurement, FitParams(method="poly", degree=4)).model
     info = model.uncertainty.info
-    assert info["noise_source"] == "second differences and the fit's residuals"
+    assert info["noise_source"] == "second differences, the spectrum and the fit's residuals"
     np.testing.assert_allclose(info["forward"]["noise"], [1.0, 1.0], rtol=0.12)
     rms, within = _ratio(model, device, plate)
     assert 0.8 <= rms <= 1.25 and within >= 0.9
@@ -969,9 +997,12 @@ def test_a_fisheyes_radial_misfit_under_the_noise_is_in_the_uncertainty(monkeypa
     assert _ratio(fit(sim.measurement, params).model, device, plate)[0] > 1.8
 
 
-def test_the_nested_radial_view_sees_nothing_on_an_exact_lens() -> None:
+@pytest.mark.parametrize("repeated", [True, False])
+def test_the_nested_radial_view_sees_nothing_on_an_exact_lens(repeated: bool) -> None:
     """Brown–Conrady itself on 17 × 25 nodes read once, for several noise draws: the
-    extra radial terms' energy stays within its noise, so no model error is stated."""
+    extra radial terms' energy stays within its noise, so no model error is stated —
+    with the noise known (as from repetitions) or read from the richer fit's residuals
+    (a plate read once)."""
     plate = camera_plate(17, 25)
     device = SimulatedDevice.camera_lens("brown-barrel", plate)
     data_params = FitParams(method="radial", radial_terms=4)
@@ -980,7 +1011,7 @@ def test_the_nested_radial_view_sees_nothing_on_an_exact_lens() -> None:
         sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=seed)
         U, X, w, _, _ = NodeData.of_measurement(sim.measurement).flat()
         noise = np.full(U.shape, 1e-6)  # 1 µm in mm²
-        got = unc._nested_radial(U, X, w, data_params, noise, U[:, None, :], "radial forward")
+        got = unc._nested_radial(U, X, w, data_params, noise, U[:, None, :], repeated, "fwd")
         assert got is not None and got.error2.shape == got.at_nodes.shape == U.shape
         quiet += not got.error2.any() and not got.at_nodes.any()
     assert quiet >= 5
@@ -1005,7 +1036,7 @@ def test_the_nested_radial_view_measures_the_misfit_between_the_nodes(
     images = device.distort(cells.reshape(-1, 2))
     true2 = ((model.forward(images).points - cells.reshape(-1, 2)) ** 2).reshape(cells.shape)
     noise = np.full(U.shape, 1e-12)  # 1e-3 µm in mm²
-    view = unc._nested_radial(U, X, w, params, noise, images.reshape(cells.shape), "forward")
+    view = unc._nested_radial(U, X, w, params, noise, images.reshape(cells.shape), True, "fwd")
     assert view is not None
     assert_allclose(view.error2.mean(axis=0), true2.mean(axis=(0, 1)), rtol=0.25)
     assert np.corrcoef(view.error2.sum(axis=1), true2.mean(axis=1).sum(axis=1))[0, 1] > 0.8
@@ -1076,3 +1107,66 @@ def test_an_exact_lens_models_noise_draws_are_rarely_over_stated(monkeypatch) ->
     assert outside() <= 3
     monkeypatch.setattr(unc, "PLATE_EXCESS_Z", 1.0)
     assert outside() >= 5
+
+
+class _Ripples:
+    """An affine device in µm counts plus a displacement of a few sinusoids 2.5–4 plate
+    steps long, 3 µm: a smoothing residual map follows it at the nodes of a plate read
+    with 0.2 µm noise, and misses it between them."""
+
+    scale = 1000.0
+
+    def __init__(self, plate: Plate) -> None:
+        _, x1, _, _ = plate.extent
+        rng = np.random.default_rng(5)
+        step = 2.0 * x1 / (plate.cols - 1)
+        self.k = rng.normal(0.0, 1.0, (6, 2))
+        self.k *= (2 * np.pi / (step * rng.uniform(2.5, 4.0, 6)) / np.hypot(*self.k.T))[:, None]
+        self.phase = rng.uniform(0.0, 2 * np.pi, (6, 2))
+        self.a = rng.normal(0.0, 3e-3 / np.sqrt(3.0), (6, 2))
+
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        p = np.asarray(xy, dtype=float)
+        d = np.stack([np.cos(p @ self.k.T + self.phase[:, c]) @ self.a[:, c] for c in (0, 1)], -1)
+        return (p + d) @ np.array([[1000.0, 2.0], [-1.0, 1000.3]]).T + np.array([5e3, -3e3])
+
+
+@pytest.mark.parametrize("interpolant", ["tps-smooth", "spline"])
+def test_a_smoothing_maps_error_between_the_nodes_is_in_the_uncertainty(
+    interpolant: str, monkeypatch
+) -> None:
+    """Read five times, held-out readings bound a smoothing map's model error at the
+    nodes; between them its bicubic or thin-plate patches miss ripples a few steps long
+    by more, which the two interpolants' difference states (RMS of error / uncertainty
+    1.0–1.15, 2.5–2.7 without it)."""
+    plate = Plate(9, 9, 20.0, 20.0)
+    device = _Ripples(plate)
+    sim = simulate_plate(plate, device, repetitions=5, noise_um=0.2, seed=3)  # type: ignore[arg-type]
+    params = FitParams(method="combined", degree=1, residual_interpolant=interpolant)
+    rms, within = _ratio(fit(sim.measurement, params).model, device, plate)
+    assert 0.6 <= rms <= 1.6 and within >= 0.8, (rms, within)
+    monkeypatch.setattr(unc, "_smoothing_map_between", lambda *args: None)
+    assert _ratio(fit(sim.measurement, params).model, device, plate)[0] > 2.0
+
+
+def test_a_combined_models_noise_read_once_comes_from_its_base() -> None:
+    """Combined on the radial base, bilinear through every node, on a wide-angle lens's
+    5 × 7 plate read once with 0.2 µm noise: the base's own residuals give the noise (a
+    quadratic's residuals' second differences alone read it at 4–6 µm, and the
+    uncertainty was 16× the error)."""
+    from app.numerics.fit import _own_residuals
+
+    plate = camera_plate(5, 7)
+    device = SimulatedDevice.camera_lens("brown-wide", plate)
+    sim = simulate_plate(plate, device, repetitions=1, noise_um=0.2, seed=106)
+    params = FitParams(method="combined", combined_base="radial")
+    model = fit(sim.measurement, params).model
+    noise = np.array(model.uncertainty.info["forward"]["noise"])
+    assert np.all((noise > 0.15) & (noise < 0.4)), noise
+    rms, within = _ratio(model, device, plate)
+    assert 0.6 <= rms <= 1.6 and within >= 0.8
+    data = NodeData.of_measurement(sim.measurement)
+    U, X, _, rows, cols = data.flat()
+    base = model.inverse_base
+    expected = (U - base(X)) / np.sqrt(1.0 - base.n_params / rows.size)
+    assert_allclose(_own_residuals(model, data)[rows, cols], expected)
