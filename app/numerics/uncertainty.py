@@ -10,11 +10,14 @@ device. Per output coordinate c and plate node i,
 - σ_c² the variance of the node readings the fit sees (the node means): pooled from
   the repetitions' variances where the plate was measured more than once, otherwise
   from the second differences along rows and columns of the residuals of a low-degree
-  fit and of the calibration's own (a smooth distortion has almost none, noise has
-  Var = 6σ²) and, for a poly or radial calibration, its residuals' mean square over
-  their degrees of freedom: the smallest, pooled with those that agree with it within
-  their sampling errors (:func:`pooled_noise`); in the forward direction mapped to plate
-  mm at each node through the calibration's own slope there (:func:`node_noise_mm`);
+  fit and of the calibration's own or its fitted base's (a smooth distortion has almost
+  none, noise has Var = 6σ²), the rough end of the low-degree residuals' spectrum
+  (:func:`spectral_noise`: a distortion smooth at the plate step has little there, where
+  second differences read its curvature) and, for a poly or radial calibration, its
+  residuals' mean square over their degrees of freedom: the smallest, pooled with those
+  that agree with it within their sampling errors (:func:`pooled_noise`); in the
+  forward direction mapped to plate mm at each node through the calibration's own slope
+  there (:func:`node_noise_mm`);
 - h_i the leverage of node i: exact for the polynomial (the hat matrix of its
   weighted design) and the radial model (of its Jacobian at the solution); for the
   refitted methods, the mean leverage the cross-validation implies
@@ -49,7 +52,8 @@ device. Per output coordinate c and plate node i,
   other residual map (a spline, a coarser table) on a plate read at least
   three times, at most what held-out readings show at full density
   (:func:`held_out_reading_error2`, less the noise term): a spline on a film scanner read
-  five times was over-stated 3× by the gap.
+  five times was over-stated 3× by the gap; those judge it at the nodes, so a smoothing
+  map adds its error between them (:func:`_smoothing_map_between`).
 
 The node values are tabulated on the plate lattice (``UncertaintyMap``) and
 interpolated bilinearly at the plate position of a point — the output of a forward
@@ -73,7 +77,8 @@ takes the worst node and every other one above the threshold that is not next to
 one (a spike spreads over its neighbours), and the nodes taken together are judged again
 by the fit without all of them — from its hat matrix, with no refit — once no node is
 left above the threshold (:func:`find_outliers`): a round per cross found costs a
-cross-validation each.
+cross-validation each. Nodes found as a group of three or more neighbours are a local
+misfit of the reference, not crosses, and stay (:func:`_misfit_groups`).
 """
 
 from __future__ import annotations
