@@ -213,16 +213,20 @@ def main() -> None:
     ap.add_argument("--plates", type=int, default=200, help="clean plates for the false-alarm rate")
     ap.add_argument("--families", action="store_true", help="also auto on every families case")
     ap.add_argument("--families-only", action="store_true", help="only the families' rows")
-    ap.add_argument("--noise", type=float, default=1.0, help="the families' noise, µm")
+    ap.add_argument(
+        "--noise", type=float, default=1.0, help="the families' noise, µm (with --families*)"
+    )
     args = ap.parse_args()
+    py = platform.python_version()
     if args.families_only:
+        now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+        print(f"# bench/accuracy_uncertainty.py, {now}, {platform.machine()}, Python {py}")
         print(f"# families, noise {args.noise} µm per coordinate (forward, inverse: ", end="")
         print("RMS of error / uncertainty, within 2.5σ):")
         for line in family_rows(2, args.noise):
             print(line, flush=True)
         return
     now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
-    py = platform.python_version()
     print(f"# bench/accuracy_uncertainty.py, {now}, {platform.machine()}, Python {py}")
     print("# RMS of error/uncertainty: mean over seeds [min–max]; share within 2.5σ: worst seed")
     print()

@@ -555,7 +555,8 @@ def _outliers(pages: Pages, cert: Certificate) -> None:
         nodes = ", ".join(f"({n.get('row')}, {n.get('col')})" for n in misfit)
         pages.paragraph(
             f"{len(misfit)} neighbouring nodes stood out together, a local misfit of the "
-            f"model rather than misplaced crosses, and were kept in the fit: {nodes}.",
+            "test's reference model or damage to the plate there rather than isolated "
+            f"misplaced crosses, and were kept in the fit (inspect the plate there): {nodes}.",
             BODY,
             INK,
         )

@@ -29,11 +29,12 @@ from .plate import Measurement
 from .poly import CONDITION_WARN
 from .report import accuracy_report, summary_of
 from .scope import shared_results
-from .selection import select
+from .selection import label, select
 from .stability import linnik_test
 from .uncertainty import (
     ALPHA,
     MISFIT_GROUP,
+    MISFIT_SPIKE,
     Outlier,
     find_outliers,
     held_out_reading_error2,
@@ -209,15 +210,18 @@ def _fit(
         "found, in rounds (those more than 2 steps from a worse one leave together and "
         "are then judged again, one by one, by the fit without all of them), worst first; "
         f"nodes found in a group of {MISFIT_GROUP} or more neighbours (rows, columns or "
-        "diagonals) are a local misfit of the reference, not misplaced crosses: kept in "
-        "the fit and listed in local_misfit",
+        f"diagonals), less those whose t exceeds {MISFIT_SPIKE:g}× the group's median, are a "
+        "local misfit of the reference or damage to the plate, not isolated misplaced "
+        "crosses: kept in the fit, not counted towards max_outlier_fraction, listed in "
+        "local_misfit",
         "local_misfit": [{"row": r, "col": c} for r, c in misfit],
     }
     if misfit:
         report["warnings"].append(
             f"{len(misfit)} neighbouring nodes stand out together from the outlier test's "
-            f"reference ({_nodes_text(misfit)}): a local misfit of the model, not misplaced "
-            "crosses; kept in the fit"
+            f"reference ({label(tester)}): a local misfit of that model or damage to the "
+            "plate there, not isolated misplaced crosses; kept in the fit, inspect the plate "
+            f"there: {_nodes_text(misfit)}"
         )
     report["nodes"]["outlier"] = _outlier_mask(report, outliers)
     if model.uncertainty is not None:
@@ -248,28 +252,33 @@ def _cross_validate(data: NodeData, params: FitParams) -> CrossValidation | Cali
 def _own_residuals(model: CalibrationModel, data: NodeData) -> Any:
     """(rows, cols, 2) inverse residuals of a fitted (not interpolating) model, or of a
     combined model's fitted inverse base, device units, scaled back to the noise they
-    leave (÷ √(1 − terms/nodes)); else None.
+    leave (÷ √(1 − parameters/residuals)); else None.
 
     A combined model's residual map passes through (or near) every node, but its base is
     a least-squares fit: what that leaves is the noise and a distortion far smoother
     than the one a low-degree polynomial leaves (a wide-angle lens on 5 × 7 nodes read
     once with 0.2 µm noise: second differences of a quadratic's residuals read 4–6 µm)."""
     U, X, _, rows, cols = data.flat()
+    # Parameters per residual: a polynomial fits each coordinate with its own terms, the
+    # lens model both with one set (its n_params over 2n residuals).
     if isinstance(model, PolynomialModel):
-        terms = model.inverse_poly.n_terms
+        share = model.inverse_poly.n_terms / rows.size
         fitted = model.inverse(X, exact=False).points
     elif isinstance(model, RadialModel):
-        terms = model.inverse_map.n_params
+        share = model.inverse_map.n_params / (2 * rows.size)
         fitted = model.inverse(X, exact=False).points
     elif isinstance(model, CombinedModel):
         base = model.inverse_base
-        terms = base.n_params if isinstance(base, RadialMap) else base.n_terms
+        if isinstance(base, RadialMap):
+            share = base.n_params / (2 * rows.size)
+        else:
+            share = base.n_terms / rows.size
         fitted = base(X)
     else:
         return None
     res = np.full((*data.shape, 2), np.nan)
     res[rows, cols] = U - fitted
-    return res / np.sqrt(max(1.0 - terms / rows.size, 0.05))
+    return res / np.sqrt(max(1.0 - share, 0.05))
 
 
 def _nodes_text(nodes: list[tuple[int, int]], most: int = 6) -> str:

@@ -303,7 +303,7 @@ def reading_noise(
         parts += [(v, n, "second differences") for v, n in difference_noise(own_residuals)]
     spectral = spectral_noise(low, data.valid)
     if spectral is not None:
-        parts.append((*spectral, "the spectrum"))
+        parts.append((*spectral, "the residuals' spectrum"))
     return pooled_noise(tuple(parts))
 
 
@@ -843,7 +843,7 @@ def _nested_radial(
     if not repeated:
         scale2 = max(float(b @ b) - explained, 0.0) / max(2 * n - u_rich.shape[1], 1)
         energy /= max(scale2, 1e-300)
-    if energy <= k + NESTED_RADIAL_Z * math.sqrt(2.0 * k):
+    if energy <= _nested_bar(k, None if repeated else 2 * n - u_rich.shape[1]):
         return NestedView(np.zeros((n, 2)), np.zeros((n, 2)))
     # The calibration's residuals are (practically) orthogonal to its Jacobian: their
     # richer fit is the richer model's difference from the calibration, linearised.
@@ -857,6 +857,18 @@ def _nested_radial(
     excess = (np.maximum(0.0, diff**2 - var) * fit.output_scale**2).reshape(2, n, s)
     at_nodes = raw @ coef * fit.output_scale
     return NestedView(excess.mean(axis=2).T, at_nodes.reshape(2, n).T)
+
+
+@lru_cache(maxsize=64)
+def _nested_bar(k: int, dof: int | None) -> float:
+    """The bar of the nested radial view's energy: χ²(k)'s mean plus
+    :data:`NESTED_RADIAL_Z` standard errors with the noise known; with the noise from the
+    richer fit's residuals (``dof`` of them) the same tail of k·F(k, dof), which is wider
+    (χ²'s bar is passed 6 % of the time for 4.7 % at 52 residuals, 8 % at 20)."""
+    bar = k + NESTED_RADIAL_Z * math.sqrt(2.0 * k)
+    if dof is None:
+        return bar
+    return k * float(f_dist.isf(chi2.sf(bar, k), k, max(dof, 1)))
 
 
 def _orthonormal_factor(a: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -1602,31 +1614,53 @@ def _separated(nodes: IntArray, rows: IntArray, cols: IntArray) -> IntArray:
 
 
 #: Nodes found that form a group this large, each within one plate step (rows, columns
-#: or diagonals) of another, are a local misfit of the reference, not misplaced crosses.
+#: or diagonals) of another, are a local misfit of the reference, not misplaced crosses;
+#: a member whose t exceeds MISFIT_SPIKE times the group's median stands out of it (a
+#: cross beside the misfit: 40 µm off, t in the thousands against a ring's 20–60).
 MISFIT_GROUP = 3
+MISFIT_SPIKE = 9.0
 
 
-def _misfit_groups(nodes: IntArray, rows: IntArray, cols: IntArray) -> IntArray:
-    """Those of ``nodes`` in a group of at least :data:`MISFIT_GROUP` neighbours (8-
-    connected on the lattice), in their order.
+def _misfit_groups(nodes: IntArray, rows: IntArray, cols: IntArray, t: FloatArray) -> IntArray:
+    """Those of ``nodes`` (with scores ``t``) in a group of at least
+    :data:`MISFIT_GROUP` neighbours (8-connected on the lattice) once the members that
+    stand out of their group (:data:`MISFIT_SPIKE`) are taken out, in their order.
 
     Misplaced crosses are independent accidents: three of them next to each other are
-    improbable (under 0.1 % of plates with three crosses on 260 nodes), where a model
-    that misses a feature about a plate step wide leaves a connected patch of nodes that
+    improbable (0.15 % of plates with three crosses on 260 nodes), where a model that
+    misses a feature about a plate step wide leaves a connected patch of nodes that
     stand out together once the noise is low enough — the misfit of a lens model
     around its centre, a random field's ripples in a corner of the plate. Left out,
-    they would also hide that misfit from the calibration's uncertainty.
+    they would also hide that misfit from the calibration's uncertainty. (Damage to the
+    plate over a few neighbouring crosses looks the same: the report says so.)
     """
-    r, c = rows[nodes], cols[nodes]
+    keep = np.ones(nodes.size, dtype=bool)
+    for _ in range(nodes.size + 1):
+        group = _components(rows[nodes], cols[nodes], keep)
+        sizes = np.bincount(group[keep], minlength=nodes.size)
+        grouped = keep & (sizes[group] >= MISFIT_GROUP)
+        spikes = np.zeros(nodes.size, dtype=bool)
+        for g in np.unique(group[grouped]):
+            members = grouped & (group == g)
+            spikes |= members & (t > MISFIT_SPIKE * float(np.median(t[members])))
+        if not spikes.any():
+            return nodes[grouped]
+        keep &= ~spikes
+    return nodes[:0]
+
+
+def _components(r: IntArray, c: IntArray, keep: BoolArray) -> IntArray:
+    """(k,) a label per node, the least index of its 8-connected component among the
+    nodes ``keep`` marks (the others label themselves)."""
     near = np.maximum(np.abs(r[:, None] - r[None, :]), np.abs(c[:, None] - c[None, :])) <= 1
-    group = np.arange(nodes.size)
-    for _ in range(nodes.size):  # label propagation: each node takes its group's least label
-        nxt = np.min(np.where(near, group[None, :], nodes.size), axis=1)
+    near &= keep[:, None] & keep[None, :]
+    group = np.arange(r.size)
+    for _ in range(r.size):  # label propagation: each node takes its group's least label
+        nxt = np.min(np.where(near | np.eye(r.size, dtype=bool), group[None, :], r.size), axis=1)
         if np.array_equal(nxt, group):
             break
         group = nxt
-    sizes = np.bincount(group, minlength=nodes.size)
-    return nodes[sizes[group] >= MISFIT_GROUP]
+    return group
 
 
 def _round_leverage(
@@ -1664,8 +1698,9 @@ def find_outliers(
     fail are put back and the test goes on one node a round, as strictly.
 
     The residual and score listed are those of the node's last judgement. Stops at
-    ``max_count`` (one more than the profile allows, so that the caller can reject) or
-    when no node exceeds the threshold.
+    ``max_count`` crosses (one more than the profile allows, so that the caller can
+    reject; nodes in misfit groups not counted, and no more than a quarter of the
+    plate's nodes taken out in all) or when no node exceeds the threshold.
     """
     full = _leave_out(data, params)
     equaliser = _equaliser(data)
@@ -1678,6 +1713,14 @@ def find_outliers(
     batch, batched = True, False
     e, rows, cols, leverage = full.held_out(), rows0, cols0, full.leverage
     cv: CrossValidation | None = None
+    # Misfit groups do not count towards the cap, but the search stops at a quarter of
+    # the plate whatever it finds.
+    room = max(max_count, rows0.size // 4)
+
+    def crosses() -> int:
+        t = np.array([found[int(k)][1] for k in out])
+        return int(out.size - _misfit_groups(out, rows0, cols0, t).size)
+
     while True:
         rnd = _scores(e, rows, cols, data.shape, leverage, equaliser)
         n = int(rnd.t.size)
@@ -1685,7 +1728,8 @@ def find_outliers(
             break
         hits = np.flatnonzero(rnd.t > threshold(n))
         hits = _sources(hits[np.argsort(-rnd.t[hits], kind="stable")], rnd.source, rows, cols)
-        full_house = out.size >= max_count  # as many as may be listed: count no more
+        # as many as may be listed: count no more
+        full_house = crosses() >= max_count or out.size >= room
         if hits.size == 0 or full_house:
             if not batched:
                 break
@@ -1700,7 +1744,8 @@ def find_outliers(
             out = out[confirmed]
             batch = batched = False
         else:
-            picks = (_separated(hits, rows, cols) if batch else hits[:1])[: max_count - out.size]
+            more = min(max_count - crosses(), room - out.size)
+            picks = (_separated(hits, rows, cols) if batch else hits[:1])[:more]
             batched |= picks.size > 1
             at = index[rows[picks], cols[picks]]
             for k, a in zip(picks, at, strict=True):
@@ -1708,15 +1753,20 @@ def find_outliers(
             out = np.concatenate([out, at])
         data = original.without(rows0[out], cols0[out])
         cv = cross_validate(data, params)
-        if out.size >= max_count and not batched:
+        if (crosses() >= max_count or out.size >= room) and not batched:
             break
         e, rows, cols = cv.forward, cv.rows, cv.cols
         leverage = _round_leverage(full, out, data, params)
-    misfit = _misfit_groups(out, rows0, cols0)
+    misfit = _misfit_groups(out, rows0, cols0, np.array([found[int(k)][1] for k in out]))
     if misfit.size:
+        # Put back; the crosses left keep the residuals and scores of their last
+        # judgement, made without the group.
         out = out[~np.isin(out, misfit)]
         data = original.without(rows0[out], cols0[out])
-        cv = cross_validate(data, params) if out.size else None
+        try:
+            cv = cross_validate(data, params) if out.size else None
+        except CalibrationError:  # the caller cross-validates the calibration itself
+            cv = None
     listed = sorted((int(k) for k in out), key=lambda k: -found[k][1])
     outliers = [
         Outlier(
@@ -1727,4 +1777,4 @@ def find_outliers(
         )
         for k in listed
     ]
-    return outliers, data, cv, [(int(rows0[k]), int(cols0[k])) for k in misfit]
+    return outliers, data, cv, sorted((int(rows0[k]), int(cols0[k])) for k in misfit)

@@ -165,8 +165,9 @@ def test_a_local_misfit_kept_in_the_fit_is_stated(client: TestClient, certified:
     text = text_of(certificate.render(replace(cert, report={**cert.report, "outlier_test": test})))
     assert (
         "Misplaced crosses None found. 3 neighbouring nodes stood out together, a local "
-        "misfit of the model rather than misplaced crosses, and were kept in the fit: (4, 5), "
-        "(4, 6), (5, 5)." in " ".join(text.split())  # lines wrapped as the page's width
+        "misfit of the test's reference model or damage to the plate there rather than "
+        "isolated misplaced crosses, and were kept in the fit (inspect the plate there): "
+        "(4, 5), (4, 6), (5, 5)." in " ".join(text.split())  # lines wrapped as the page's width
     )
 
 

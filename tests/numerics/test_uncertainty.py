@@ -778,35 +778,54 @@ def test_misfit_groups_are_three_or_more_connected_nodes(nodes, grouped) -> None
     rows = np.array([r for r, _ in nodes] + [8, 0], dtype=np.int64)  # two more, not found
     cols = np.array([c for _, c in nodes] + [0, 9], dtype=np.int64)
     found = np.arange(len(nodes), dtype=np.int64)[::-1]  # worst first, any order
-    got = unc._misfit_groups(found, rows, cols)
+    t = np.linspace(30.0, 50.0, found.size)
+    got = unc._misfit_groups(found, rows, cols, t)
     assert sorted(zip(rows[got].tolist(), cols[got].tolist(), strict=True)) == sorted(grouped)
     assert list(got) == [k for k in found if k in set(got)]  # in the order found
 
 
-def _low_noise_fisheye(outliers: int = 0, mode: str = "reject"):
+def test_a_cross_that_stands_out_of_a_misfit_group_is_not_in_it() -> None:
+    """A ring of misfit (t 30–50) with a cross 40 µm off among them (t 2,000): the cross
+    is not part of the group; nor is a member that leaves only two behind."""
+    ring = [(3, 5), (3, 6), (3, 7), (4, 7), (5, 7), (5, 6), (5, 5), (4, 5)]
+    rows = np.array([r for r, _ in ring], dtype=np.int64)
+    cols = np.array([c for _, c in ring], dtype=np.int64)
+    nodes = np.arange(len(ring), dtype=np.int64)
+    t = np.array([40.0, 2000.0, 35.0, 50.0, 30.0, 45.0, 38.0, 33.0])
+    assert list(unc._misfit_groups(nodes, rows, cols, t)) == [0, 2, 3, 4, 5, 6, 7]
+    three = nodes[:3]
+    assert unc._misfit_groups(three, rows, cols, t[:3]).size == 0  # (3, 5), (3, 7) apart
+
+
+def _low_noise_fisheye(outliers: int = 0, mode: str = "reject", seed: int = 2):
     """A 120° fisheye on 9 × 13 read five times with 0.3 µm noise, fitted by the lens
     model of four radial terms, which misses it by ~2 µm in a ring a plate step around
     its centre: the nodes there stand out from the noise as misplaced crosses would."""
     plate = camera_plate(9, 13)
     sim = simulate_plate(
-        plate, Fisheye(plate, 120.0), repetitions=5, noise_um=0.3, seed=2,
+        plate, Fisheye(plate, 120.0), repetitions=5, noise_um=0.3, seed=seed,
         outliers=outliers, outlier_um=40.0,
     )  # fmt: skip
     return sim, fit(sim.measurement, FitParams(method="radial", radial_terms=4, outliers=mode))
 
 
 def test_a_lens_models_misfit_around_its_centre_is_not_a_group_of_crosses() -> None:
+    """Found as a group, not cut short by the cap of max_outlier_fraction (5 % of 117
+    nodes: 6), and none listed as a cross."""
     sim, result = _low_noise_fisheye()
     report = result.report
-    misfit = {(n["row"], n["col"]) for n in report["outlier_test"]["local_misfit"]}
-    assert report["outliers"] == [] and len(misfit) == 6
-    # the ring around the node nearest the distortion centre (4, 6)
-    assert all(max(abs(r - 4), abs(c - 6)) == 1 for r, c in misfit)
-    assert any(
-        w.startswith("6 neighbouring nodes stand out together from the outlier test's reference (")
-        and w.endswith("): a local misfit of the model, not misplaced crosses; kept in the fit")
-        for w in report["warnings"]
-    )
+    listed = report["outlier_test"]["local_misfit"]
+    misfit = [(n["row"], n["col"]) for n in listed]
+    assert report["outliers"] == [] and len(misfit) == 11 and misfit == sorted(misfit)
+    # the node nearest the distortion centre (4, 6) and the ring around it, and beyond
+    assert all(max(abs(r - 4), abs(c - 6)) <= 2 for r, c in misfit)
+    assert {(3, 5), (3, 6), (3, 7), (4, 5), (4, 7), (5, 5), (5, 6), (5, 7)} <= set(misfit)
+    assert (
+        "11 neighbouring nodes stand out together from the outlier test's reference (radial "
+        "4 terms + tangential): a local misfit of that model or damage to the plate there, "
+        "not isolated misplaced crosses; kept in the fit, inspect the plate there: (2, 6), "
+        "(3, 5), (3, 6), (3, 7), (4, 5), (4, 6) and 5 more"
+    ) in report["warnings"]
     # kept in the fit: the calibration is the one with the test off
     keep = fit(sim.measurement, FitParams(method="radial", radial_terms=4, outliers="keep"))
     for part in ("x", "y"):
@@ -817,10 +836,15 @@ def test_a_lens_models_misfit_around_its_centre_is_not_a_group_of_crosses() -> N
     assert "local_misfit" in keep.report["outlier_test"]
 
 
-def test_crosses_are_found_beside_a_lens_models_misfit() -> None:
-    sim, result = _low_noise_fisheye(outliers=2)
+@pytest.mark.parametrize("seed", [2, 4, 7, 8])
+def test_crosses_are_found_beside_and_within_a_lens_models_misfit(seed: int) -> None:
+    """Three crosses 40 µm off, on seeds 4, 7 and 8 one of them inside the ring of the
+    misfit: it stands out of the group and is listed (it was kept in the group before
+    its members were judged against the group's median)."""
+    sim, result = _low_noise_fisheye(outliers=3, seed=seed)
     listed = sorted((o["row"], o["col"]) for o in result.report["outliers"])
     assert listed == sorted(map(tuple, sim.outlier_nodes.tolist()))
+    assert len(result.report["outlier_test"]["local_misfit"]) >= 8
 
 
 def test_the_equaliser_is_the_local_slope_over_the_mean() -> None:
@@ -888,7 +912,9 @@ def test_an_exact_polynomial_read_once_states_no_model_error_from_its_noise(monk
     sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=9)  # type: ignore[arg-type]
     model = fit(sim.measurement, FitParams(method="poly", degree=4)).model
     info = model.uncertainty.info
-    assert info["noise_source"] == "second differences, the spectrum and the fit's residuals"
+    assert info["noise_source"] == (
+        "second differences, the residuals' spectrum and the fit's residuals"
+    )
     np.testing.assert_allclose(info["forward"]["noise"], [1.0, 1.0], rtol=0.12)
     rms, within = _ratio(model, device, plate)
     assert 0.8 <= rms <= 1.25 and within >= 0.9
@@ -1168,5 +1194,5 @@ def test_a_combined_models_noise_read_once_comes_from_its_base() -> None:
     data = NodeData.of_measurement(sim.measurement)
     U, X, _, rows, cols = data.flat()
     base = model.inverse_base
-    expected = (U - base(X)) / np.sqrt(1.0 - base.n_params / rows.size)
+    expected = (U - base(X)) / np.sqrt(1.0 - base.n_params / (2 * rows.size))  # 2n residuals
     assert_allclose(_own_residuals(model, data)[rows, cols], expected)
