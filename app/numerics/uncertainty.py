@@ -839,11 +839,11 @@ def _nested_radial(
     energy = explained - float(np.sum((u_own.T @ b) ** 2))
     # Read once, the noise comes from the residuals themselves, which the misfit
     # inflates: judged by what the richer fit leaves (the nested F test) instead.
-    scale2 = 1.0
+    scale2, dof = 1.0, 2 * n - u_rich.shape[1]
     if not repeated:
-        scale2 = max(float(b @ b) - explained, 0.0) / max(2 * n - u_rich.shape[1], 1)
+        scale2 = max(float(b @ b) - explained, 0.0) / max(dof, 1)
         energy /= max(scale2, 1e-300)
-    if energy <= _nested_bar(k, None if repeated else 2 * n - u_rich.shape[1]):
+    if energy <= _nested_bar(k, None if repeated else dof):
         return NestedView(np.zeros((n, 2)), np.zeros((n, 2)))
     # The calibration's residuals are (practically) orthogonal to its Jacobian: their
     # richer fit is the richer model's difference from the calibration, linearised.
@@ -1717,9 +1717,11 @@ def find_outliers(
     # the plate whatever it finds.
     room = max(max_count, rows0.size // 4)
 
-    def crosses() -> int:
+    def left_to_find() -> int:
+        """How many more nodes may be taken out: crosses up to the cap, nodes up to room."""
         t = np.array([found[int(k)][1] for k in out])
-        return int(out.size - _misfit_groups(out, rows0, cols0, t).size)
+        crosses = out.size - _misfit_groups(out, rows0, cols0, t).size
+        return int(min(max_count - crosses, room - out.size))
 
     while True:
         rnd = _scores(e, rows, cols, data.shape, leverage, equaliser)
@@ -1728,9 +1730,8 @@ def find_outliers(
             break
         hits = np.flatnonzero(rnd.t > threshold(n))
         hits = _sources(hits[np.argsort(-rnd.t[hits], kind="stable")], rnd.source, rows, cols)
-        # as many as may be listed: count no more
-        full_house = crosses() >= max_count or out.size >= room
-        if hits.size == 0 or full_house:
+        more = left_to_find()  # none: as many as may be listed, count no more
+        if hits.size == 0 or more <= 0:
             if not batched:
                 break
             # Nodes that left together are judged again, each as if put back alone,
@@ -1744,7 +1745,6 @@ def find_outliers(
             out = out[confirmed]
             batch = batched = False
         else:
-            more = min(max_count - crosses(), room - out.size)
             picks = (_separated(hits, rows, cols) if batch else hits[:1])[:more]
             batched |= picks.size > 1
             at = index[rows[picks], cols[picks]]
@@ -1753,7 +1753,7 @@ def find_outliers(
             out = np.concatenate([out, at])
         data = original.without(rows0[out], cols0[out])
         cv = cross_validate(data, params)
-        if (crosses() >= max_count or out.size >= room) and not batched:
+        if left_to_find() <= 0 and not batched:
             break
         e, rows, cols = cv.forward, cv.rows, cv.cols
         leverage = _round_leverage(full, out, data, params)
