@@ -37,10 +37,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.numerics.fit import fit
+from app.numerics.outliers import ALPHA
 from app.numerics.params import FitParams
 from app.numerics.plate import Plate
 from app.numerics.simulate import SimulatedDevice, camera_plate, simulate_plate
-from app.numerics.uncertainty import ALPHA
 
 CASES = [
     ("film scanner", Plate(13, 20, 10.0, 10.0), 5, {"method": "poly", "degree": 5}),

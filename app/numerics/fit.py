@@ -21,9 +21,12 @@ from .crossval import CrossValidation, cross_validate
 from .errors import CalibrationError, EstimationError
 from .lattice import NodeData
 from .methods import fit_model, fit_model_timed
+from .model_error import interpolates_every_node
 from .models import CalibrationModel, PolynomialModel, RadialModel
 from .models.combined import CombinedModel
 from .models.radial import RadialMap
+from .noise import reading_noise
+from .outliers import ALPHA, MISFIT_GROUP, MISFIT_SPIKE, Outlier, find_outliers, reference_params
 from .params import FitParams
 from .plate import Measurement
 from .poly import CONDITION_WARN
@@ -31,18 +34,7 @@ from .report import accuracy_report, summary_of
 from .scope import shared_results
 from .selection import label, select
 from .stability import linnik_test
-from .uncertainty import (
-    ALPHA,
-    MISFIT_GROUP,
-    MISFIT_SPIKE,
-    Outlier,
-    find_outliers,
-    held_out_reading_error2,
-    interpolates_every_node,
-    reading_noise,
-    reference_params,
-    uncertainty_of,
-)
+from .uncertainty import held_out_reading_error2, uncertainty_of
 
 __all__ = ["FitResult", "acceptance", "fit", "fit_model", "model_problems"]
 

@@ -50,12 +50,12 @@ from .gaps import missing_node_noise
 from .lattice import NodeData
 from .methods import fit_model
 from .models.base import BoolArray
+from .noise import device_scale, reading_noise
 from .params import MAX_DEGREE, FitParams
 from .plate import Measurement
 from .poly import FloatArray
 from .report import UM_PER_MM, figures
 from .scope import shared_results
-from .uncertainty import device_scale, reading_noise
 
 SPEED_POINTS = 50_000
 MAX_CANDIDATES = 64
