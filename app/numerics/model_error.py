@@ -12,7 +12,6 @@ from scipy.fft import dctn
 from scipy.ndimage import uniform_filter
 from scipy.optimize import brentq
 from scipy.stats import chi2
-from scipy.stats import f as f_dist
 
 from . import dense
 from .bases import n_terms, vander2d
@@ -120,8 +119,6 @@ def nested_excess(
 #: A radial calibration's model error is also measured against this many more radial
 #: terms (r^(2n+2) … in the normalised radius), where the plate has room for them.
 NESTED_RADIAL_TERMS = 4
-#: ... counted where their energy exceeds its noise by this many standard errors.
-NESTED_RADIAL_Z = 2.0
 #: ... where the richer fit keeps at least this many residuals per parameter.
 NESTED_RADIAL_DOF = 2
 #: Singular values of the whitened richer design below this share of the largest are
@@ -148,20 +145,20 @@ def _nested_radial(
     what: str,
 ) -> NestedView | None:
     """The squared model error of a radial map about each node as
-    :data:`NESTED_RADIAL_TERMS` more radial terms see it; None where the plate leaves
-    the richer fit fewer than :data:`NESTED_RADIAL_DOF` residuals per parameter, or the
-    fit fails. ``repeated``: ``noise`` is the repetitions' (else it was read off the
-    residuals and second differences, which the misfit itself inflates: the test and
-    the difference's noise variance then take the noise the richer fit leaves, as a
-    nested F test does — a 120° fisheye on 5 × 7 read once, 2.1–2.6 under-stated with
-    the pooled noise, whose energy 8.1 fell short of the bar of 9.7).
+    :data:`NESTED_RADIAL_TERMS` more radial terms see it; None where the plate leaves the
+    richer fit fewer than :data:`NESTED_RADIAL_DOF` residuals per parameter, or the fit
+    fails. ``repeated``: ``noise`` is the repetitions' (else it was read off the
+    residuals and second differences, which the misfit itself inflates: the extra terms'
+    energy is then judged by the noise the richer fit leaves, as a nested F test does —
+    a 120° fisheye on 5 × 7 read once, 2.1–2.6 under-stated with the pooled noise).
 
     The fit's residuals, whitened by their noise ``noise`` (n, 2), are fitted again by
-    the linearised model with the extra radial coefficients. Where the extra terms'
-    share of that fit exceeds its noise, χ²(K), by :data:`NESTED_RADIAL_Z` standard
-    errors √(2K), the model error at a point is the richer fit's difference from the
-    calibration there, squared, less that difference's noise variance; each node takes
-    its mean over ``around`` (n, S, 2): S input points covering the node's cell. Else 0.
+    the linearised model with the extra coefficients. The extra terms' energy (the
+    richer fit's beyond the calibration's) is, without a misfit, χ²(K)'s mean K; the
+    share of it beyond that, 1 − K/energy, is the misfit's, and the extra coefficients
+    are shrunk by its root (positive-part James–Stein). The model error at a point is
+    the shrunk richer fit's difference from the calibration there, squared; each node
+    takes its mean over ``around`` (n, S, 2): S input points covering the node's cell.
     With it, the difference at the nodes: what the other views need not see again.
 
     A lens whose radial profile the polynomial in r² cannot follow (an equidistant
@@ -169,7 +166,11 @@ def _nested_radial(
     node's noise and changing sign from node to node, and largest between the radii the
     nodes sample: on a 5 × 7 plate twice the fit's residuals at the nodes (the fit bends
     to them). The richer radial polynomial follows it with few extra parameters, at the
-    nodes and between them."""
+    nodes and between them. Until 2026-12-25 the view counted only an energy beyond two
+    standard errors of its noise, and then whole: a ptlens moustache on 5 × 7 read five
+    times, radial 4 off by 0.43 µm RMS over the plate noise-free but far less at the
+    nodes, fell short of the bar and was under-stated 2.6× on both draws measured (now
+    1.39 on one; 2.6 on the other, where that energy is within its noise)."""
     n = inputs.shape[0]
     try:
         fit = fit_radial_map(inputs, outputs, w, params.radial_terms, params.tangential, what=what)
@@ -187,7 +188,7 @@ def _nested_radial(
     b = np.concatenate([residuals[:, 0], residuals[:, 1]]) * white
     raw = fit.design_at(inputs, k)
     design = raw * white[:, None]
-    u_own, own = _orthonormal_factor(design[:, :p])
+    u_own, _ = _orthonormal_factor(design[:, :p])
     u_rich, richer = _orthonormal_factor(design)
     # The extra terms' share: the richer fit's explained energy beyond the calibration's.
     explained = float(np.sum((u_rich.T @ b) ** 2))
@@ -198,32 +199,21 @@ def _nested_radial(
     if not repeated:
         scale2 = max(float(b @ b) - explained, 0.0) / max(dof, 1)
         energy /= max(scale2, 1e-300)
-    if energy <= _nested_bar(k, None if repeated else dof):
+    # Without a misfit the extra terms' energy averages k (the noise known) or the F
+    # test's k·dof/(dof − 2); the share of it beyond that is the misfit's: the extra
+    # coefficients shrunk by it (positive-part James–Stein), with no bar to pass, so
+    # that a misfit just short of one is not dropped whole.
+    null = k if repeated else k * dof / max(dof - 2, 1)
+    if energy <= null:
         return NestedView(np.zeros((n, 2)), np.zeros((n, 2)))
     # The calibration's residuals are (practically) orthogonal to its Jacobian: their
     # richer fit is the richer model's difference from the calibration, linearised.
-    coef = richer @ (u_rich.T @ b)
+    coef = richer @ (u_rich.T @ b) * math.sqrt(1.0 - null / energy)
     s = around.shape[1]
-    at = fit.design_at(around.reshape(-1, 2), k)  # (2nS, p + k)
-    diff = at @ coef
-    # Nested least squares: the difference's noise is the difference of the variances.
-    var = np.sum((at @ richer) ** 2, axis=1) - np.sum((at[:, :p] @ own) ** 2, axis=1)
-    var = var * scale2
-    excess = (np.maximum(0.0, diff**2 - var) * fit.output_scale**2).reshape(2, n, s)
+    at = fit.design_at(around.reshape(-1, 2), k)
+    excess = ((at @ coef) ** 2 * fit.output_scale**2).reshape(2, n, s)
     at_nodes = raw @ coef * fit.output_scale
     return NestedView(excess.mean(axis=2).T, at_nodes.reshape(2, n).T)
-
-
-@lru_cache(maxsize=64)
-def _nested_bar(k: int, dof: int | None) -> float:
-    """The bar of the nested radial view's energy: χ²(k)'s mean plus
-    :data:`NESTED_RADIAL_Z` standard errors with the noise known; with the noise from the
-    richer fit's residuals (``dof`` of them) the same tail of k·F(k, dof), which is wider
-    (χ²'s bar is passed 6 % of the time for 4.7 % at 52 residuals, 8 % at 20)."""
-    bar = k + NESTED_RADIAL_Z * math.sqrt(2.0 * k)
-    if dof is None:
-        return bar
-    return k * float(f_dist.isf(chi2.sf(bar, k), k, max(dof, 1)))
 
 
 def _orthonormal_factor(a: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -37,13 +37,14 @@ device. Per output coordinate c and plate node i,
   two degrees higher sees (the mean square of their difference at the nodes less its
   noise kσ²/n, beyond its standard error σ²√(2k)/n: k extra terms resolve a misfit they
   can follow √(n/k) times finer than the held-out residuals, whose noise fills all n
-  nodes); for a radial calibration the misfit four more radial terms see, over each
-  node's cell, not at the node alone (:func:`.model_error._nested_radial`: on a coarse plate the fit
-  bends to the nodes and misses most between them), the other views then seeing only
-  what the richer model leaves in the held-out residuals. Then what those views and the
-  noise leave unexplained, by
-  three more: each node and each 3 × 3 neighbourhood (:func:`.model_error.local_excess`, within a
-  budget of false detections), and the cosine spectrum of the held-out residuals, where a periodic
+  nodes); for a radial calibration the misfit four more radial terms see, shrunk by
+  the share of their energy beyond its noise, over each
+  node's cell, not at the node alone (:func:`.model_error._nested_radial`: on a coarse
+  plate the fit bends to the nodes and misses most between them), the other views then
+  seeing only what the richer model leaves in the held-out residuals. Then what those
+  views and the noise leave unexplained, by three more: each node and each 3 × 3
+  neighbourhood (:func:`.model_error.local_excess`, within a budget of false
+  detections), and the cosine spectrum of the held-out residuals, where a periodic
   error below every node's noise gathers (:func:`.model_error.spectral_excess`). For a bilinear
   table through every node (combined, k = 1; interp's table of the readings) at most its
   error between the nodes estimated a posteriori (its difference from the bicubic spline

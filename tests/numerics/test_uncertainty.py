@@ -545,16 +545,17 @@ def test_a_fisheyes_radial_misfit_under_the_noise_is_in_the_uncertainty(monkeypa
 
 
 @pytest.mark.parametrize("repeated", [True, False])
-def test_the_nested_radial_view_sees_nothing_on_an_exact_lens(repeated: bool) -> None:
-    """Brown–Conrady itself on 17 × 25 nodes read once, for several noise draws: the
-    extra radial terms' energy stays within its noise, so no model error is stated —
-    with the noise known (as from repetitions) or read from the richer fit's residuals
-    (a plate read once)."""
+def test_the_nested_radial_view_sees_little_on_an_exact_lens(repeated: bool) -> None:
+    """Brown–Conrady itself on 17 × 25 nodes read once, 12 noise draws: the extra
+    terms' energy beyond its mean is noise, shrunk by its share, so the view states
+    nothing on a quarter of the draws or more and, in units of the noise, a small part
+    of what the fit's p = 12 parameters carry, Σ h = p, on average — with the noise
+    known (as from repetitions) or read from the richer fit's residuals (read once)."""
     plate = camera_plate(17, 25)
     device = SimulatedDevice.camera_lens("brown-barrel", plate)
     data_params = FitParams(method="radial", radial_terms=4)
-    quiet = 0
-    for seed in range(6):
+    stated = []
+    for seed in range(12):
         sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=seed)
         U, X, w, _, _ = NodeData.of_measurement(sim.measurement).flat()
         noise = np.full(U.shape, 1e-6)  # 1 µm in mm²
@@ -562,8 +563,11 @@ def test_the_nested_radial_view_sees_nothing_on_an_exact_lens(repeated: bool) ->
             U, X, w, data_params, noise, U[:, None, :], repeated, "fwd"
         )
         assert got is not None and got.error2.shape == got.at_nodes.shape == U.shape
-        quiet += not got.error2.any() and not got.at_nodes.any()
-    assert quiet >= 5
+        assert (got.error2 == 0).all() == (got.at_nodes == 0).all()
+        stated.append(float(got.error2.sum() / 1e-6))
+    assert sum(s == 0.0 for s in stated) >= 3
+    assert np.mean(stated) < 0.25 * 12
+    assert max(stated) < 12
 
 
 @pytest.mark.parametrize(("rows", "cols", "between"), [(5, 7, 2.0), (9, 13, 1.0)])
@@ -636,8 +640,9 @@ def test_a_coarse_fisheyes_misfit_between_the_nodes_is_in_the_uncertainty(monkey
 def test_an_exact_lens_models_noise_draws_are_rarely_over_stated(monkeypatch) -> None:
     """Brown–Conrady itself (the inverse map of the simulator's lens is the model) on
     5 × 7 nodes read five times, 30 noise draws: the RMS of error / uncertainty of the
-    inverse is outside 0.6–1.6 on 2 (6 when the plate-wide excess counted beyond one
-    standard error, which is twice the model's noise term here)."""
+    inverse is outside 0.6–1.6 on 3, all over-stated (7 when the plate-wide excess
+    counted beyond one standard error, which is twice the model's noise term here; 2
+    before the nested radial view shrank, 2026-12-25, instead of passing a bar)."""
     plate = camera_plate(5, 7)
     device = SimulatedDevice.camera_lens("brown-mild", plate)
     params = FitParams(method="radial", radial_terms=3, tangential=True, outliers="keep")
