@@ -153,13 +153,14 @@ def _nested_radial(
     a 120° fisheye on 5 × 7 read once, 2.1–2.6 under-stated with the pooled noise).
 
     The fit's residuals, whitened by their noise ``noise`` (n, 2), are fitted again by
-    the linearised model with the extra coefficients. The extra terms' energy (the
-    richer fit's beyond the calibration's) is, without a misfit, χ²(K)'s mean K; the
-    share of it beyond that, 1 − K/energy, is the misfit's, and the extra coefficients
-    are shrunk by its root (positive-part James–Stein). The model error at a point is
-    the shrunk richer fit's difference from the calibration there, squared; each node
-    takes its mean over ``around`` (n, S, 2): S input points covering the node's cell.
-    With it, the difference at the nodes: what the other views need not see again.
+    the linearised model with the extra coefficients, nested: the richer fit's
+    difference from the calibration's own, the residuals' part outside the own design
+    fitted by the richer one. Its energy E, whitened, is χ²(K) without a misfit, mean
+    K; the difference is scaled by √(1 − K/E) (0 where E ≤ K), so that its energy is
+    E − K, the unbiased estimate of the misfit's. The model error at a point is that
+    scaled difference there, squared; each node takes its mean over ``around``
+    (n, S, 2): S input points covering the node's cell. With it, the difference at the
+    nodes: what the other views need not see again.
 
     A lens whose radial profile the polynomial in r² cannot follow (an equidistant
     fisheye's arctangent) leaves a residual that oscillates along the radius, below a
@@ -188,27 +189,27 @@ def _nested_radial(
     b = np.concatenate([residuals[:, 0], residuals[:, 1]]) * white
     raw = fit.design_at(inputs, k)
     design = raw * white[:, None]
-    u_own, _ = _orthonormal_factor(design[:, :p])
+    u_own = _orthonormal_factor(design[:, :p])[0]
     u_rich, richer = _orthonormal_factor(design)
-    # The extra terms' share: the richer fit's explained energy beyond the calibration's.
-    explained = float(np.sum((u_rich.T @ b) ** 2))
-    energy = explained - float(np.sum((u_own.T @ b) ** 2))
-    # Read once, the noise comes from the residuals themselves, which the misfit
-    # inflates: judged by what the richer fit leaves (the nested F test) instead.
-    scale2, dof = 1.0, 2 * n - u_rich.shape[1]
-    if not repeated:
-        scale2 = max(float(b @ b) - explained, 0.0) / max(dof, 1)
+    # What the calibration's own design (whitened) leaves of the residuals, fitted by
+    # the richer one: the difference of the two nested fits, and its energy.
+    outside = b - u_own @ (u_own.T @ b)
+    projected = u_rich.T @ outside
+    energy = float(projected @ projected)
+    dof = 2 * n - u_rich.shape[1]
+    if repeated:
+        null = float(k)
+    else:
+        # Read once, the noise comes from the residuals themselves, which the misfit
+        # inflates: judged by what the richer fit leaves (the nested F test) instead,
+        # whose mean is k·dof/(dof − 2).
+        scale2 = max(float(outside @ outside) - energy, 0.0) / dof
         energy /= max(scale2, 1e-300)
-    # Without a misfit the extra terms' energy averages k (the noise known) or the F
-    # test's k·dof/(dof − 2); the share of it beyond that is the misfit's: the extra
-    # coefficients shrunk by it (positive-part James–Stein), with no bar to pass, so
-    # that a misfit just short of one is not dropped whole.
-    null = k if repeated else k * dof / max(dof - 2, 1)
+        null = k * dof / (dof - 2)
+    # No bar to pass: a misfit just short of one is not dropped whole.
     if energy <= null:
         return NestedView(np.zeros((n, 2)), np.zeros((n, 2)))
-    # The calibration's residuals are (practically) orthogonal to its Jacobian: their
-    # richer fit is the richer model's difference from the calibration, linearised.
-    coef = richer @ (u_rich.T @ b) * math.sqrt(1.0 - null / energy)
+    coef = richer @ projected * math.sqrt(1.0 - null / energy)
     s = around.shape[1]
     at = fit.design_at(around.reshape(-1, 2), k)
     excess = ((at @ coef) ** 2 * fit.output_scale**2).reshape(2, n, s)
@@ -218,8 +219,8 @@ def _nested_radial(
 
 def _orthonormal_factor(a: FloatArray) -> tuple[FloatArray, FloatArray]:
     """a's thin SVD as (U, V Σ⁻¹), singular values below :data:`NESTED_RCOND` of the
-    largest dropped: U's columns span a's, and a design row g has the fitted value
-    g V Σ⁻¹ Uᵀ b with unit-noise variance |g V Σ⁻¹|²."""
+    largest dropped: U's columns span a's, and V Σ⁻¹ Uᵀ b are the coefficients of b's
+    least-squares fit by a."""
     u, sv, vt = np.linalg.svd(a, full_matrices=False)
     keep = sv > sv[0] * NESTED_RCOND
     return u[:, keep], np.asarray(vt[keep].T / sv[keep])

@@ -31,17 +31,17 @@ device. Per output coordinate c and plate node i,
   share of their noise the smoothing keeps (diag(S Sᵀ) σ²(1 + h)) — a model's error is
   spatially coherent and survives the smoothing, the noise mostly does not — and the
   plate-wide excess of the held-out residuals over the noise (E e_cv² = σ² +
-  Var(prediction) + bias², so mean e_cv² − σ²(1 + mean h)), counted only beyond its own
-  standard error; the second catches an error that varies faster than the plate step,
+  Var(prediction) + bias², so mean e_cv² − σ²(1 + mean h)), counted only beyond two of
+  its standard errors; the second catches an error that varies faster than the plate step,
   which no smoothing keeps. For a polynomial calibration also the misfit the polynomial
   two degrees higher sees (the mean square of their difference at the nodes less its
   noise kσ²/n, beyond its standard error σ²√(2k)/n: k extra terms resolve a misfit they
   can follow √(n/k) times finer than the held-out residuals, whose noise fills all n
-  nodes); for a radial calibration the misfit four more radial terms see, shrunk by
-  the share of their energy beyond its noise, over each
-  node's cell, not at the node alone (:func:`.model_error._nested_radial`: on a coarse
-  plate the fit bends to the nodes and misses most between them), the other views then
-  seeing only what the richer model leaves in the held-out residuals. Then what those
+  nodes); for a radial calibration the misfit four more radial terms see, scaled to
+  the energy they find beyond their noise, over each node's cell, not at the node
+  alone (:func:`.model_error._nested_radial`: on a coarse plate the fit bends to the
+  nodes and misses most between them), the other views then seeing only what the
+  richer model leaves in the held-out residuals. Then what those
   views and the noise leave unexplained, by three more: each node and each 3 × 3
   neighbourhood (:func:`.model_error.local_excess`, within a budget of false
   detections), and the cosine spectrum of the held-out residuals, where a periodic

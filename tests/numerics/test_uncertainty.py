@@ -13,6 +13,7 @@ from app.numerics.errors import ParameterError
 from app.numerics.fit import fit
 from app.numerics.lattice import NodeData
 from app.numerics.methods import fit_model
+from app.numerics.models.radial import fit_radial_map
 from app.numerics.params import FitParams
 from app.numerics.plate import Measurement, Plate
 from app.numerics.poly import fit_poly
@@ -546,7 +547,7 @@ def test_a_fisheyes_radial_misfit_under_the_noise_is_in_the_uncertainty(monkeypa
 
 @pytest.mark.parametrize("repeated", [True, False])
 def test_the_nested_radial_view_sees_little_on_an_exact_lens(repeated: bool) -> None:
-    """Brown–Conrady itself on 17 × 25 nodes read once, 12 noise draws: the extra
+    """Brown–Conrady itself on 17 × 25 nodes read once, 24 noise draws: the extra
     terms' energy beyond its mean is noise, shrunk by its share, so the view states
     nothing on a quarter of the draws or more and, in units of the noise, a small part
     of what the fit's p = 12 parameters carry, Σ h = p, on average — with the noise
@@ -555,7 +556,7 @@ def test_the_nested_radial_view_sees_little_on_an_exact_lens(repeated: bool) -> 
     device = SimulatedDevice.camera_lens("brown-barrel", plate)
     data_params = FitParams(method="radial", radial_terms=4)
     stated = []
-    for seed in range(12):
+    for seed in range(24):
         sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=seed)
         U, X, w, _, _ = NodeData.of_measurement(sim.measurement).flat()
         noise = np.full(U.shape, 1e-6)  # 1 µm in mm²
@@ -563,11 +564,51 @@ def test_the_nested_radial_view_sees_little_on_an_exact_lens(repeated: bool) -> 
             U, X, w, data_params, noise, U[:, None, :], repeated, "fwd"
         )
         assert got is not None and got.error2.shape == got.at_nodes.shape == U.shape
-        assert (got.error2 == 0).all() == (got.at_nodes == 0).all()
         stated.append(float(got.error2.sum() / 1e-6))
-    assert sum(s == 0.0 for s in stated) >= 3
-    assert np.mean(stated) < 0.25 * 12
-    assert max(stated) < 12
+    assert sum(s == 0.0 for s in stated) >= 6  # 9–10 measured
+    assert np.mean(stated) < 0.25 * 12  # 1.2–1.3
+    assert max(stated) < 12  # 8.1–8.3
+
+
+@pytest.mark.parametrize("repeated", [True, False])
+def test_the_nested_radial_view_is_the_nested_difference_scaled_to_its_excess_energy(
+    repeated: bool,
+) -> None:
+    """Radial 3 on a ptlens moustache, 9 × 13 nodes read once: at the nodes the view is
+    the difference of the nested least-squares fits of the calibration's whitened
+    residuals (here by lstsq on the richer linearised design and on its first p
+    columns), scaled by √(1 − K/E), E that difference's energy — K = 4 with the noise
+    known (given as 3 µm, so that E is near K and the scale matters), and read once E in
+    units of what the richer fit leaves, K = 4·dof/(dof − 2)."""
+    plate = camera_plate(9, 13)
+    device = SimulatedDevice.camera_lens("ptlens-moustache", plate)
+    sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=3)
+    U, X, w, _, _ = NodeData.of_measurement(sim.measurement).flat()
+    params = FitParams(method="radial", radial_terms=3, tangential=False)
+    sigma = 3e-3  # mm
+    view = model_error._nested_radial(
+        U, X, w, params, np.full(U.shape, sigma**2), U[:, None, :], repeated, "fwd"
+    )
+    calibration = fit_radial_map(U, X, w, 3, False, what="test")
+    scale = calibration.output_scale
+    design = calibration.design_at(U, 4) * scale / sigma
+    p = design.shape[1] - 4
+    r = (X - calibration.map(U)) / sigma
+    b = np.concatenate([r[:, 0], r[:, 1]])
+    rich = design @ np.linalg.lstsq(design, b, rcond=None)[0]
+    difference = rich - design[:, :p] @ np.linalg.lstsq(design[:, :p], b, rcond=None)[0]
+    energy, k = float(difference @ difference), 4.0
+    if not repeated:
+        dof = b.size - p - 4
+        energy /= float(b @ b - rich @ rich) / dof
+        k = 4.0 * dof / (dof - 2)
+    factor = math.sqrt(1.0 - k / energy)
+    if repeated:
+        assert 0.3 < factor < 0.8
+    expected = (difference * sigma * factor).reshape(2, -1).T  # mm
+    assert view is not None
+    assert_allclose(view.at_nodes, expected, rtol=1e-6, atol=1e-12)
+    assert_allclose(view.error2, expected**2, rtol=1e-6, atol=1e-18)
 
 
 @pytest.mark.parametrize(("rows", "cols", "between"), [(5, 7, 2.0), (9, 13, 1.0)])
@@ -624,8 +665,8 @@ def test_a_coarse_fisheyes_misfit_between_the_nodes_is_in_the_uncertainty(monkey
     """A 120° fisheye on 5 × 7 nodes read five times, radial 4: the lens model's misfit
     between the nodes is twice what the nodes show and beyond every view at the nodes.
     Over four noise draws the median RMS of error / uncertainty is 0.74 with the nested
-    view over the cells (0.59–2.51: one draw's misfit is within the view's noise), 1.93
-    without it."""
+    view over the cells (0.60–1.43; 0.59–2.51 before the view shrank instead of passing
+    a bar, 2026-12-25: one draw's misfit was within its noise), 1.93 without it."""
     plate = camera_plate(5, 7)
     device = Fisheye(plate, 120.0)
     params = FitParams(method="radial", radial_terms=4, inverse="exact")
