@@ -153,14 +153,16 @@ def _nested_radial(
     a 120° fisheye on 5 × 7 read once, 2.1–2.6 under-stated with the pooled noise).
 
     The fit's residuals, whitened by their noise ``noise`` (n, 2), are fitted again by
-    the linearised model with the extra coefficients, nested: the richer fit's
-    difference from the calibration's own, the residuals' part outside the own design
-    fitted by the richer one. Its energy E, whitened, is χ²(K) without a misfit, mean
-    K; the difference is scaled by √(1 − K/E) (0 where E ≤ K), so that its energy is
-    E − K, the unbiased estimate of the misfit's. The model error at a point is that
-    scaled difference there, squared; each node takes its mean over ``around``
-    (n, S, 2): S input points covering the node's cell. With it, the difference at the
-    nodes: what the other views need not see again.
+    the linearised model with the extra coefficients: the richer model's difference
+    from the calibration. What the extra terms explain beyond the calibration's own
+    design, E, whitened, is χ²(K) without a misfit, mean K; the difference is scaled by
+    √(1 − K/E) (0 where E ≤ K), so that the extra terms' share becomes E − K, the
+    unbiased estimate of the misfit's. The model error at a point is that scaled
+    difference there, squared; each node takes its mean over ``around`` (n, S, 2): S
+    input points covering the node's cell. With it, the difference at the nodes: what
+    the other views need not see again. (The residuals of the calibration, fitted with
+    its own weights, need not be orthogonal to its design in the noise's metric: their
+    part in it is a difference from the calibration too, and kept.)
 
     A lens whose radial profile the polynomial in r² cannot follow (an equidistant
     fisheye's arctangent) leaves a residual that oscillates along the radius, below a
@@ -191,11 +193,11 @@ def _nested_radial(
     design = raw * white[:, None]
     u_own = _orthonormal_factor(design[:, :p])[0]
     u_rich, richer = _orthonormal_factor(design)
-    # What the calibration's own design (whitened) leaves of the residuals, fitted by
-    # the richer one: the difference of the two nested fits, and its energy.
-    outside = b - u_own @ (u_own.T @ b)
-    projected = u_rich.T @ outside
-    energy = float(projected @ projected)
+    # The residuals' richer fit is the richer model's difference from the calibration,
+    # linearised; the extra terms' energy is what it explains beyond the own design.
+    fitted = u_rich.T @ b
+    explained = float(fitted @ fitted)
+    energy = explained - float(np.sum((u_own.T @ b) ** 2))
     dof = 2 * n - u_rich.shape[1]
     if repeated:
         null = float(k)
@@ -203,13 +205,13 @@ def _nested_radial(
         # Read once, the noise comes from the residuals themselves, which the misfit
         # inflates: judged by what the richer fit leaves (the nested F test) instead,
         # whose mean is k·dof/(dof − 2).
-        scale2 = max(float(outside @ outside) - energy, 0.0) / dof
+        scale2 = max(float(b @ b) - explained, 0.0) / dof
         energy /= max(scale2, 1e-300)
         null = k * dof / (dof - 2)
     # No bar to pass: a misfit just short of one is not dropped whole.
     if energy <= null:
         return NestedView(np.zeros((n, 2)), np.zeros((n, 2)))
-    coef = richer @ projected * math.sqrt(1.0 - null / energy)
+    coef = richer @ fitted * math.sqrt(1.0 - null / energy)
     s = around.shape[1]
     at = fit.design_at(around.reshape(-1, 2), k)
     excess = ((at @ coef) ** 2 * fit.output_scale**2).reshape(2, n, s)

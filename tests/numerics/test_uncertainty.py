@@ -575,11 +575,11 @@ def test_the_nested_radial_view_is_the_nested_difference_scaled_to_its_excess_en
     repeated: bool,
 ) -> None:
     """Radial 3 on a ptlens moustache, 9 × 13 nodes read once: at the nodes the view is
-    the difference of the nested least-squares fits of the calibration's whitened
-    residuals (here by lstsq on the richer linearised design and on its first p
-    columns), scaled by √(1 − K/E), E that difference's energy — K = 4 with the noise
-    known (given as 3 µm, so that E is near K and the scale matters), and read once E in
-    units of what the richer fit leaves, K = 4·dof/(dof − 2)."""
+    the least-squares fit of the calibration's whitened residuals by the richer
+    linearised design (here by lstsq), scaled by √(1 − K/E), E what the extra terms
+    explain beyond the design's first p columns — K = 4 with the noise known (given as
+    3 µm, so that E is near K and the scale matters), and read once E in units of what
+    the richer fit leaves, K = 4·dof/(dof − 2)."""
     plate = camera_plate(9, 13)
     device = SimulatedDevice.camera_lens("ptlens-moustache", plate)
     sim = simulate_plate(plate, device, repetitions=1, noise_um=1.0, seed=3)
@@ -596,8 +596,8 @@ def test_the_nested_radial_view_is_the_nested_difference_scaled_to_its_excess_en
     r = (X - calibration.map(U)) / sigma
     b = np.concatenate([r[:, 0], r[:, 1]])
     rich = design @ np.linalg.lstsq(design, b, rcond=None)[0]
-    difference = rich - design[:, :p] @ np.linalg.lstsq(design[:, :p], b, rcond=None)[0]
-    energy, k = float(difference @ difference), 4.0
+    own = design[:, :p] @ np.linalg.lstsq(design[:, :p], b, rcond=None)[0]
+    energy, k = float(rich @ rich - own @ own), 4.0
     if not repeated:
         dof = b.size - p - 4
         energy /= float(b @ b - rich @ rich) / dof
@@ -605,7 +605,7 @@ def test_the_nested_radial_view_is_the_nested_difference_scaled_to_its_excess_en
     factor = math.sqrt(1.0 - k / energy)
     if repeated:
         assert 0.3 < factor < 0.8
-    expected = (difference * sigma * factor).reshape(2, -1).T  # mm
+    expected = (rich * sigma * factor).reshape(2, -1).T  # mm
     assert view is not None
     assert_allclose(view.at_nodes, expected, rtol=1e-6, atol=1e-12)
     assert_allclose(view.error2, expected**2, rtol=1e-6, atol=1e-18)
