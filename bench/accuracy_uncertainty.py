@@ -29,6 +29,7 @@ import datetime as dt
 import platform
 import sys
 import time
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -175,7 +176,10 @@ def _ratios(model: Any, device: Any, plate: Plate, seed: int) -> list[tuple[floa
     return out
 
 
-def family_rows(draws: int, noise_um: float = 1.0) -> list[str]:
+def family_rows(draws: int, noise_um: float = 1.0, own_seeds: bool = False) -> list[str]:
+    """``own_seeds``: each case draws its own noise (its seed offset by a hash of its
+    name); by default the cases of one plate shape share their seed, and so one noise
+    realisation per draw, which makes the count move by many cases at once."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import accuracy_families as af
     import accuracy_methods as am
@@ -190,7 +194,7 @@ def family_rows(draws: int, noise_um: float = 1.0) -> list[str]:
                 case.device,
                 repetitions=case.repetitions,
                 noise_um=noise_um,
-                seed=case.seed + 100 * draw,
+                seed=case.seed + 100 * draw + (zlib.crc32(case.name.encode()) if own_seeds else 0),
                 **(holes if case.holes else {}),  # type: ignore[arg-type]
             )
             result = fit(sim.measurement, FitParams(method="auto"))
@@ -216,6 +220,9 @@ def main() -> None:
     ap.add_argument(
         "--noise", type=float, default=1.0, help="the families' noise, µm (with --families*)"
     )
+    ap.add_argument(
+        "--own-seeds", action="store_true", help="each families case its own noise draws"
+    )
     args = ap.parse_args()
     py = platform.python_version()
     if args.families_only:
@@ -223,7 +230,7 @@ def main() -> None:
         print(f"# bench/accuracy_uncertainty.py, {now}, {platform.machine()}, Python {py}")
         print(f"# families, noise {args.noise} µm per coordinate (forward, inverse: ", end="")
         print("RMS of error / uncertainty, within 2.5σ):")
-        for line in family_rows(2, args.noise):
+        for line in family_rows(2, args.noise, args.own_seeds):
             print(line, flush=True)
         return
     now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
@@ -249,7 +256,7 @@ def main() -> None:
     if args.families:
         print()
         print("independent families (forward, inverse: RMS of error / uncertainty, within 2.5σ):")
-        for line in family_rows(2, args.noise):
+        for line in family_rows(2, args.noise, args.own_seeds):
             print(line, flush=True)
 
 
