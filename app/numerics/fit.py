@@ -29,7 +29,7 @@ from .noise import reading_noise
 from .outliers import ALPHA, MISFIT_GROUP, MISFIT_SPIKE, Outlier, find_outliers, reference_params
 from .params import FitParams
 from .plate import Measurement
-from .poly import CONDITION_WARN
+from .poly import CONDITION_WARN, Poly2D
 from .report import accuracy_report, summary_of
 from .scope import shared_results
 from .selection import label, select
@@ -251,23 +251,23 @@ def _own_residuals(model: CalibrationModel, data: NodeData) -> Any:
     than the one a low-degree polynomial leaves (a wide-angle lens on 5 × 7 nodes read
     once with 0.2 µm noise: second differences of a quadratic's residuals read 4–6 µm)."""
     U, X, _, rows, cols = data.flat()
-    # Parameters per residual: a polynomial fits each coordinate with its own terms, the
-    # lens model both with one set (its n_params over 2n residuals).
     if isinstance(model, PolynomialModel):
-        share = model.inverse_poly.n_terms / rows.size
+        inverse: Poly2D | RadialMap = model.inverse_poly
         fitted = model.inverse(X, exact=False).points
     elif isinstance(model, RadialModel):
-        share = model.inverse_map.n_params / (2 * rows.size)
+        inverse = model.inverse_map
         fitted = model.inverse(X, exact=False).points
     elif isinstance(model, CombinedModel):
-        base = model.inverse_base
-        if isinstance(base, RadialMap):
-            share = base.n_params / (2 * rows.size)
-        else:
-            share = base.n_terms / rows.size
-        fitted = base(X)
+        inverse = model.inverse_base
+        fitted = inverse(X)
     else:
         return None
+    # Parameters per residual: a polynomial fits each coordinate with its own terms, the
+    # lens model both with one set (its n_params over 2n residuals).
+    if isinstance(inverse, RadialMap):
+        share = inverse.n_params / (2 * rows.size)
+    else:
+        share = inverse.n_terms / rows.size
     res = np.full((*data.shape, 2), np.nan)
     res[rows, cols] = U - fitted
     return res / np.sqrt(max(1.0 - share, 0.05))

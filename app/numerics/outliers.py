@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 from scipy.stats import f as f_dist
 
 from . import dense
@@ -509,16 +510,16 @@ def _misfit_groups(nodes: IntArray, rows: IntArray, cols: IntArray, t: FloatArra
 
 
 def _components(r: IntArray, c: IntArray, keep: BoolArray) -> IntArray:
-    """(k,) a label per node, the least index of its 8-connected component among the
-    nodes ``keep`` marks (the others label themselves)."""
-    near = np.maximum(np.abs(r[:, None] - r[None, :]), np.abs(c[:, None] - c[None, :])) <= 1
-    near &= keep[:, None] & keep[None, :]
-    group = np.arange(r.size)
-    for _ in range(r.size):  # label propagation: each node takes its group's least label
-        nxt = np.min(np.where(near | np.eye(r.size, dtype=bool), group[None, :], r.size), axis=1)
-        if np.array_equal(nxt, group):
-            break
-        group = nxt
+    """(k,) a label per node: its 8-connected component on the lattice among the nodes
+    ``keep`` marks; each of the others a label of its own."""
+    group = np.zeros(r.size, dtype=np.int64)
+    if r.size == 0:
+        return group
+    grid = np.zeros((int(r.max()) + 1, int(c.max()) + 1), dtype=bool)
+    grid[r[keep], c[keep]] = True
+    labels, count = ndimage.label(grid, structure=np.ones((3, 3), dtype=bool))
+    group[keep] = labels[r[keep], c[keep]] - 1
+    group[~keep] = count + np.arange(int((~keep).sum()))
     return group
 
 
