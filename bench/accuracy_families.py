@@ -17,6 +17,9 @@ here, independently of that code, so that tuning to the simulator shows:
 - **fisheye lenses**: equidistant, r_d = f·atan(r/f), 90° and 120° across the diagonal,
   decentred — the lens model fits the forward map, not its inverse (``auto`` then takes
   the exact inverse);
+- **tilted plates**: the division lens (3 %) and the moustache lens looking at a plate
+  tilted 1° and 3° about a diagonal axis from 100 mm — perspective, a homography, before
+  the lens distorts (``perspective`` in the lens model);
 - **astronomical detectors** in the manner of FITS SIP: a skewed linear map to 15 µm pixels
   plus a random polynomial distortion of total order 2–4, a few pixels at the corners,
   on 11 × 21 and 21 × 41 plates over 120 × 60 mm;
@@ -165,6 +168,27 @@ def fisheye_lens(plate: Plate, fov_deg: float) -> Device:
     return Device(250.0, fn)
 
 
+def _tilt(tilt_deg: float, distance_mm: float = 100.0) -> Map:
+    """The perspective image of a plate tilted by ``tilt_deg`` about a diagonal axis,
+    seen from ``distance_mm`` with magnification 1 at its middle."""
+    a = np.array([0.8, 0.6])
+    th = math.radians(tilt_deg)
+    k = np.array([[0.0, 0.0, a[1]], [0.0, 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    rot = np.eye(3) + math.sin(th) * k + (1 - math.cos(th)) * k @ k  # Rodrigues
+
+    def fn(p: np.ndarray) -> np.ndarray:
+        q = p[..., 0:1] * rot[:, 0] + p[..., 1:2] * rot[:, 1]
+        return distance_mm * q[..., :2] / (distance_mm + q[..., 2:3])
+
+    return fn
+
+
+def tilted_lens(lens: Device, tilt_deg: float) -> Device:
+    """``lens`` looking at a tilted plate: perspective, then the lens."""
+    tilt = _tilt(tilt_deg)
+    return Device(lens.scale, lambda p: lens.fn(tilt(p)))
+
+
 def sip_detector(plate: Plate, seed: int) -> Device:
     """An astronomical detector in the manner of FITS SIP: a skewed linear map to pixels
     (15 µm, 66.7 px/mm) plus a polynomial distortion of total order 2–4 with a few
@@ -200,6 +224,8 @@ def cases() -> list[am.Case]:
             ("moustache", moustache_lens(plate)),
             ("fisheye 90°", fisheye_lens(plate, 90.0)),
             ("fisheye 120°", fisheye_lens(plate, 120.0)),
+            ("tilt 1° division 3%", tilted_lens(division_lens(plate, 0.03), 1.0)),
+            ("tilt 3° moustache", tilted_lens(moustache_lens(plate), 3.0)),
         ):
             out += [
                 am.Case(f"{name} {rows}x{cols}", plate, dev, ell, rows + ell)  # type: ignore[arg-type]
@@ -241,10 +267,10 @@ def main() -> None:
         "ratio = auto / best peer (forward, inverse)"
     )
     print(
-        f"| {'case':<22} | ℓ | {'best peer':<12} | {'fwd':>6} | {'inv':>6} | "
+        f"| {'case':<28} | ℓ | {'best peer':<12} | {'fwd':>6} | {'inv':>6} | "
         f"{'auto picks':<22} | {'fwd':>6} | {'inv':>6} | ratio fwd | ratio inv |"
     )
-    print("|" + "|".join("-" * w for w in (24, 3, 14, 8, 8, 24, 8, 8, 11, 11)) + "|")
+    print("|" + "|".join("-" * w for w in (30, 3, 14, 8, 8, 24, 8, 8, 11, 11)) + "|")
     skipped: dict[str, str] = {}
     ratios = []
     t0 = time.perf_counter()
@@ -259,7 +285,7 @@ def main() -> None:
             af, ai = res.auto.fwd_rms, res.auto.inv_rms
             ratios.append((af / pf, ai / pi))
             print(
-                f"| {case.name:<22} | {case.repetitions} | {peer:<12} | {am._fmt(pf):>6} | "
+                f"| {case.name:<28} | {case.repetitions} | {peer:<12} | {am._fmt(pf):>6} | "
                 f"{am._fmt(pi):>6} | {res.auto_method:<22} | {am._fmt(af):>6} | "
                 f"{am._fmt(ai):>6} | {af / pf:9.2f} | {ai / pi:9.2f} |",
                 flush=True,

@@ -81,6 +81,7 @@ OURS: dict[str, dict[str, Any]] = {
         for n in (1, 2, 3, 4)
         for t in (False, True)
     },
+    "radial 3+t+h": {"method": "radial", "radial_terms": 3, "perspective": True},
     "combined 3 spline": {"method": "combined", "degree": 3, "residual_interpolant": "spline"},
     "combined radial": {"method": "combined", "combined_base": "radial"},
     "combined radial spline": {
@@ -109,7 +110,7 @@ OURS: dict[str, dict[str, Any]] = {
 
 #: Parameters added with the radial method; a candidate using them is checked against the
 #: same candidate without them.
-NEW_KEYS = ("combined_base", "residual_interpolant")
+NEW_KEYS = ("combined_base", "residual_interpolant", "perspective")
 
 
 @dataclass
@@ -359,7 +360,10 @@ def _label(p: FitParams) -> str:
     if p.method == "interp":
         return "interp"
     if p.method == "radial":
-        return f"radial {d.get('radial_terms')}{'+t' if d.get('tangential') else ''}"
+        return (
+            f"radial {d.get('radial_terms')}{'+t' if d.get('tangential') else ''}"
+            f"{'+h' if d.get('perspective') else ''}"
+        )
     extra = ""
     if d.get("combined_base") not in (None, "poly"):
         extra += f" {d['combined_base']}"

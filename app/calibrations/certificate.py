@@ -289,6 +289,7 @@ def method_text(method: str, params: Mapping[str, Any]) -> str:
     if method == "radial" or radial_base:
         text += f", {params.get('radial_terms')} radial terms"
         text += " + tangential" if params.get("tangential") else ""
+        text += " + perspective" if params.get("perspective") else ""
     if method == "combined":
         interpolant = params.get("residual_interpolant") or "bilinear"
         if interpolant == "bilinear":

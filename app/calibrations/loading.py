@@ -124,7 +124,7 @@ def model_export(session: Session, device_id: str, version: int) -> ModelExport:
     device = devices.get_device(session, device_id)
     calibration = service.get_calibration(session, device_id, version, with_model=True)
     document = {
-        "format": MODEL_FORMAT,
+        "format": calibration.model.get("format", MODEL_FORMAT),
         "device": device_id,
         "version": version,
         "content_hash": calibration.content_hash,

@@ -330,7 +330,15 @@ def _radial(data: NodeData, params: FitParams) -> ClosedForm:
 
     def held(inputs: FloatArray, outputs: FloatArray, what: str) -> FloatArray:
         # the same fit as fit_model's (memoised)
-        fit = fit_radial_map(inputs, outputs, w, params.radial_terms, params.tangential, what=what)
+        fit = fit_radial_map(
+            inputs,
+            outputs,
+            w,
+            params.radial_terms,
+            params.tangential,
+            perspective=params.perspective,
+            what=what,
+        )
         r = held_out_residuals(_orthonormal(fit.jacobian), fit.weighted_residuals[:, None], folds)
         r = r[:, 0] / fit.sqrt_weights
         return np.stack([r[:n], r[n:]], axis=1) * fit.output_scale

@@ -65,7 +65,9 @@ def _radial(
 ) -> tuple[FloatArray, FloatArray]:
     # the calibration's own inverse fit (memoised under its name)
     what = "radial inverse" if params.method == "radial" else "combined inverse radial"
-    fit = fit_radial_map(X, U, w, params.radial_terms, params.tangential, what=what)
+    fit = fit_radial_map(
+        X, U, w, params.radial_terms, params.tangential, perspective=params.perspective, what=what
+    )
     q, r = np.linalg.qr(fit.jacobian)
     h = np.sum(np.linalg.solve(r.T, fit.design_at(gaps).T) ** 2, axis=0)
     m, n = gaps.shape[0], X.shape[0]

@@ -51,7 +51,10 @@ def _fit_model(data: NodeData, params: FitParams) -> CalibrationModel:
             interpolant=params.residual_interpolant,
             radial_terms=params.radial_terms,
             tangential=params.tangential,
+            perspective=params.perspective,
         )
     if params.method == "radial":
-        return fit_radial(data, params.radial_terms, params.tangential, params.inverse)
+        return fit_radial(
+            data, params.radial_terms, params.tangential, params.inverse, params.perspective
+        )
     raise EstimationError(f"fit_model needs a concrete method, got {params.method!r}")

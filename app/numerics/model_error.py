@@ -176,7 +176,15 @@ def _nested_radial(
     1.39 on one; 2.6 on the other, where that energy is within its noise)."""
     n = inputs.shape[0]
     try:
-        fit = fit_radial_map(inputs, outputs, w, params.radial_terms, params.tangential, what=what)
+        fit = fit_radial_map(
+            inputs,
+            outputs,
+            w,
+            params.radial_terms,
+            params.tangential,
+            perspective=params.perspective,
+            what=what,
+        )
     except CalibrationError:
         return None
     k = NESTED_RADIAL_TERMS

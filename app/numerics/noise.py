@@ -190,7 +190,9 @@ def radial_leverage(
 ) -> FloatArray:
     """(n, 2) each node's leverage under the lens model of ``p`` (its Jacobian's hat
     matrix at the solution), per output coordinate."""
-    fit = fit_radial_map(inputs, outputs, w, p.radial_terms, p.tangential, what=what)
+    fit = fit_radial_map(
+        inputs, outputs, w, p.radial_terms, p.tangential, perspective=p.perspective, what=what
+    )
     q, _ = np.linalg.qr(fit.jacobian)
     h: FloatArray = np.sum(q**2, axis=1)
     n = inputs.shape[0]

@@ -382,7 +382,15 @@ def _leave_out(data: NodeData, params: FitParams) -> _LeaveOut:
     fit), with the cross-validation's basis."""
     U, X, w, rows, cols = data.flat()
     if params.method == "radial":
-        fit = fit_radial_map(U, X, w, params.radial_terms, params.tangential, what="radial forward")
+        fit = fit_radial_map(
+            U,
+            X,
+            w,
+            params.radial_terms,
+            params.tangential,
+            perspective=params.perspective,
+            what="radial forward",
+        )
         q, _ = np.linalg.qr(fit.jacobian)
         e = fit.weighted_residuals[:, None]
         return _LeaveOut(q, e, fit.sqrt_weights, fit.output_scale, U.shape[0])

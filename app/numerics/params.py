@@ -51,6 +51,9 @@ class FitParams:
     #: The lens model (method ``radial``, and the radial base of ``combined``).
     radial_terms: int = 3
     tangential: bool = True
+    #: A homography instead of an affine map from the corrected image to the plate (its
+    #: two projective terms h1, h2): a camera sees a tilted plate in perspective.
+    perspective: bool = False
     #: The combined method's stage 1 (``poly`` of ``degree``, or ``radial``) and its
     #: residual map (``bilinear`` every ``residual_step`` nodes as in the 1986 method,
     #: or ``spline``: a smoothing spline at every node, smoothing chosen by the unbiased
@@ -96,7 +99,7 @@ class FitParams:
             raise ParameterError(
                 f"stability_p must be a number in (0, 0.5), got {p!r}", "stability_p"
             )
-        for name in ("auto_activate", "tangential"):
+        for name in ("auto_activate", "tangential", "perspective"):
             if not isinstance(getattr(self, name), bool):
                 raise ParameterError(
                     f"{name} must be true or false, got {getattr(self, name)!r}", name

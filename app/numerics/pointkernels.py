@@ -12,10 +12,12 @@ the generated ones (``kernelgen.py``): flat views, per-block work columns alloca
 once a worker has claimed a block, a vector pass for the cell indices and local
 coordinates, then a scalar pass for the table lookups (gathers are not vectorised).
 
-Radial parameters ``rp`` (16,): ``cx, cy, 1/scale, k1, k2, k3, k4, p1, p2, a0, a1, a2,
-b0, b1, b2, 0`` — the distortion centre and normalising scale of the input, the
-radial and tangential coefficients, and the affine map to the output
-(``x = a0 + a1 gx + a2 gy``, ``y = b0 + b1 gx + b2 gy``). Unused radial terms are 0.
+Radial parameters ``rp`` (17,): ``cx, cy, 1/scale, k1, k2, k3, k4, p1, p2, a0, a1, a2,
+b0, b1, b2, h1, h2`` — the distortion centre and normalising scale of the input, the
+radial and tangential coefficients, and the homography to the output
+(``x = (a0 + a1 gx + a2 gy) / w``, ``y = (b0 + b1 gx + b2 gy) / w``,
+``w = 1 + h1 gx + h2 gy``; h = 0, an affine map, unless the fit has ``perspective``).
+Unused radial terms are 0.
 
 Patch tables ``coef`` (ny − 1, nx − 1, 32): per cell and output o, the coefficients
 ``coef[i, j, 16 o + a + 4 b]`` of ``s^a t^b`` in the cell's local coordinates (s, t)
@@ -178,12 +180,14 @@ def _distort(rp, u, v):  # pragma: no cover - compiled
 @njit(inline="always", cache=True)
 def _radial(rp, u, v):  # pragma: no cover - compiled
     gx, gy = _distort(rp, u, v)
-    return rp[9] + rp[10] * gx + rp[11] * gy, rp[12] + rp[13] * gx + rp[14] * gy
+    den = 1.0 + rp[15] * gx + rp[16] * gy  # 1 exactly for an affine output map
+    return (rp[9] + rp[10] * gx + rp[11] * gy) / den, (rp[12] + rp[13] * gx + rp[14] * gy) / den
 
 
 @njit(inline="always", cache=True)
 def _radial_jacobian(rp, u, v):  # pragma: no cover - compiled
-    """∂(x, y)/∂(u, v) of the radial map: the affine part times ∂g/∂d over the scale."""
+    """∂(x, y)/∂(u, v) of the radial map: ∂(x, y)/∂g (the affine part, or by the
+    quotient rule the homography's) times ∂g/∂d over the scale."""
     dx = (u - rp[0]) * rp[2]
     dy = (v - rp[1]) * rp[2]
     r2 = dx * dx + dy * dy
@@ -193,11 +197,20 @@ def _radial_jacobian(rp, u, v):  # pragma: no cover - compiled
     gxx = f + 2.0 * dx * dx * fp + 2.0 * p1 * dy + 6.0 * p2 * dx
     gxy = 2.0 * dx * dy * fp + 2.0 * p1 * dx + 2.0 * p2 * dy
     gyy = f + 2.0 * dy * dy * fp + 6.0 * p1 * dy + 2.0 * p2 * dx
+    gx = dx * f + 2.0 * p1 * dx * dy + p2 * (r2 + 2.0 * dx * dx)
+    gy = dy * f + p1 * (r2 + 2.0 * dy * dy) + 2.0 * p2 * dx * dy
+    den = 1.0 + rp[15] * gx + rp[16] * gy
+    x = (rp[9] + rp[10] * gx + rp[11] * gy) / den
+    y = (rp[12] + rp[13] * gx + rp[14] * gy) / den
+    m00 = (rp[10] - x * rp[15]) / den
+    m01 = (rp[11] - x * rp[16]) / den
+    m10 = (rp[13] - y * rp[15]) / den
+    m11 = (rp[14] - y * rp[16]) / den
     s = rp[2]
-    j00 = (rp[10] * gxx + rp[11] * gxy) * s
-    j01 = (rp[10] * gxy + rp[11] * gyy) * s
-    j10 = (rp[13] * gxx + rp[14] * gxy) * s
-    j11 = (rp[13] * gxy + rp[14] * gyy) * s
+    j00 = (m00 * gxx + m01 * gxy) * s
+    j01 = (m00 * gxy + m01 * gyy) * s
+    j10 = (m10 * gxx + m11 * gxy) * s
+    j11 = (m10 * gxy + m11 * gyy) * s
     return j00, j01, j10, j11
 
 

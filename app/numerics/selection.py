@@ -67,6 +67,7 @@ CANDIDATE_KEYS = (
     "residual_values",
     "radial_terms",
     "tangential",
+    "perspective",
     "combined_base",
     "residual_interpolant",
 )
@@ -95,7 +96,8 @@ TIE_RULE = (
 
 
 def default_candidates() -> list[dict[str, Any]]:
-    """poly 1–7; radial 1–4 terms with and without tangential terms; combined on
+    """poly 1–7; radial 1–4 terms with and without tangential terms, each with an
+    affine and a projective output map (a tilted plate); combined on
     polynomials of degree 2–4 and on the radial model, each with a bilinear and a
     spline residual, on poly 3 and the radial model with the interpolating thin-plate
     map, and on poly 1, poly 3 and the radial model with the smoothing one (refused on
@@ -115,7 +117,8 @@ def default_candidates() -> list[dict[str, Any]]:
     return (
         [{"method": "poly", "degree": d} for d in range(1, 8)]
         + [
-            {"method": "radial", "radial_terms": k, "tangential": t}
+            {"method": "radial", "radial_terms": k, "tangential": t, "perspective": h}
+            for h in (False, True)
             for t in (False, True)
             for k in range(1, 5)
         ]
@@ -126,7 +129,7 @@ def default_candidates() -> list[dict[str, Any]]:
 
 def complexity(p: FitParams, n_nodes: int) -> int:
     """Fitted parameters of a candidate (both outputs), the tie-break: fewer is simpler."""
-    radial = 2 + p.radial_terms + (2 if p.tangential else 0) + 6
+    radial = 2 + p.radial_terms + (2 if p.tangential else 0) + 6 + (2 if p.perspective else 0)
     if p.method == "poly":
         return 2 * n_terms(p.degree)
     if p.method == "radial":
@@ -147,10 +150,13 @@ def label(p: FitParams) -> str:
     if p.method == "interp":
         return "interp"
     if p.method == "radial":
-        return f"radial {p.radial_terms} terms{' + tangential' if p.tangential else ''}"
+        return (
+            f"radial {p.radial_terms} terms{' + tangential' if p.tangential else ''}"
+            f"{' + perspective' if p.perspective else ''}"
+        )
     if p.method == "combined":
         base = (
-            f"radial {p.radial_terms}{'+t' if p.tangential else ''}"
+            f"radial {p.radial_terms}{'+t' if p.tangential else ''}{'+h' if p.perspective else ''}"
             if p.combined_base == "radial"
             else f"degree {p.degree}"
         )
@@ -171,14 +177,19 @@ def concrete(p: FitParams) -> dict[str, Any]:
     if p.method == "poly":
         return {"method": "poly", "degree": p.degree, "basis": p.basis}
     if p.method == "radial":
-        return {"method": "radial", "radial_terms": p.radial_terms, "tangential": p.tangential}
+        return {
+            "method": "radial",
+            "radial_terms": p.radial_terms,
+            "tangential": p.tangential,
+            "perspective": p.perspective,
+        }
     out: dict[str, Any] = {
         "method": "combined",
         "combined_base": p.combined_base,
         "residual_interpolant": p.residual_interpolant,
     }
     if p.combined_base == "radial":
-        out.update(radial_terms=p.radial_terms, tangential=p.tangential)
+        out.update(radial_terms=p.radial_terms, tangential=p.tangential, perspective=p.perspective)
     else:
         out.update(degree=p.degree, basis=p.basis)
     if p.residual_interpolant == "bilinear":

@@ -15,6 +15,11 @@ from .models import MODEL_TYPES, CalibrationModel
 from .uncertainty import Uncertainty
 
 FORMAT = "calib-model/1"
+#: calib-model/1 plus the ``projective`` terms of a radial map (a ``perspective`` fit):
+#: only such a model is tagged so, and an evaluator that knows only /1 refuses it
+#: instead of evaluating it as an affine map.
+FORMAT_PROJECTIVE = "calib-model/2"
+FORMATS = (FORMAT, FORMAT_PROJECTIVE)
 
 
 def dump_model(model: CalibrationModel) -> dict[str, Any]:
@@ -24,7 +29,9 @@ def dump_model(model: CalibrationModel) -> dict[str, Any]:
     domain of validity and the solver settings, so that an offline evaluator can
     reproduce the ``out_of_domain`` and ``not_converged`` flags too.
     """
-    out = {"format": FORMAT, **model.to_dict(), "domain": _domain(model), "solver": SOLVER}
+    body = model.to_dict()
+    fmt = FORMAT_PROJECTIVE if _has_key(body, "projective") else FORMAT
+    out = {"format": fmt, **body, "domain": _domain(model), "solver": SOLVER}
     if model.uncertainty is not None:
         out["uncertainty"] = model.uncertainty.to_dict()
     return out
@@ -68,8 +75,10 @@ def _domain(model: CalibrationModel) -> dict[str, Any]:
 def load_model(d: dict[str, Any]) -> CalibrationModel:
     """Rebuild a model from :func:`dump_model` output (or a bare ``to_dict``)."""
     fmt = d.get("format", FORMAT)
-    if fmt != FORMAT:
-        raise ParameterError(f"unknown model format {fmt!r}; expected {FORMAT!r}", "format")
+    if fmt not in FORMATS:
+        raise ParameterError(
+            f"unknown model format {fmt!r}; expected one of {', '.join(FORMATS)}", "format"
+        )
     method = d.get("method")
     if method not in MODEL_TYPES:
         raise ParameterError(f"unknown model method {method!r}", "method")
@@ -78,3 +87,12 @@ def load_model(d: dict[str, Any]) -> CalibrationModel:
     if d.get("uncertainty") is not None:
         model = model.with_uncertainty(Uncertainty.from_dict(model.lattice, d["uncertainty"]))
     return model
+
+
+def _has_key(obj: Any, key: str) -> bool:
+    """Whether ``key`` is a key of any dict nested in ``obj``."""
+    if isinstance(obj, dict):
+        return key in obj or any(_has_key(v, key) for v in obj.values())
+    if isinstance(obj, list):
+        return any(_has_key(v, key) for v in obj)
+    return False

@@ -35,6 +35,7 @@ HELP = {
     "max_outlier_fraction": "in [0, 0.5]",
     "max_age_days": "recalibration due after this many days",
     "radial_terms": "lens model, 1–4",
+    "perspective": "lens model: the plate tilted against the sensor (a homography)",
     "auto_activate": "activate an accepted calibration on upload",
 }
 DEVICE_FIELDS = ("id", "name", "description", "unit")

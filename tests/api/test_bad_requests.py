@@ -35,8 +35,8 @@ NPY = {"Content-Type": "application/x-npy"}
 KNOWN = (
     "method, degree, basis, residual_step, residual_values, weights, inverse, "
     "extrapolation, max_s_r_um, max_r_max_um, stability_p, auto_activate, radial_terms, "
-    "tangential, combined_base, residual_interpolant, outliers, max_outlier_fraction, "
-    "max_uncertainty_um, max_age_days"
+    "tangential, perspective, combined_base, residual_interpolant, outliers, "
+    "max_outlier_fraction, max_uncertainty_um, max_age_days"
 )
 
 
@@ -248,6 +248,15 @@ CASES: list[tuple[str, str, str, Any, str, int, str]] = [
         "operator",
         422,
         "residual_interpolant must be one of 'bilinear', 'spline', 'tps', 'tps-smooth', got 'rbf'",
+    ),
+    (
+        "perspective not a boolean",
+        "post",
+        "/v1/devices/{d}/calibrations",
+        lambda w: {"json": {"grid_id": w.grid, "params": {"perspective": "yes"}}},
+        "operator",
+        422,
+        "perspective must be true or false, got 'yes'",
     ),
     (
         "unknown fit parameter",

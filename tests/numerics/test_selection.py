@@ -170,7 +170,7 @@ def test_unsupported_candidates_are_reported_not_fatal() -> None:
         (
             [{"method": "poly", "colour": 1}],
             "candidates[0]: unknown field(s) colour; allowed: method, degree, basis, "
-            "residual_step, residual_values, radial_terms, tangential, combined_base, "
+            "residual_step, residual_values, radial_terms, tangential, perspective, combined_base, "
             "residual_interpolant",
         ),
         ([{"method": "poly", "degree": 9}], "degree must be between 1 and 7, got 9"),

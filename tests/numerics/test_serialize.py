@@ -45,4 +45,6 @@ def test_round_trip_is_bit_for_bit(scanner, params: FitParams) -> None:
 def test_unknown_format_is_refused() -> None:
     with pytest.raises(ParameterError) as err:
         load_model({"format": "calib-model/99", "method": "poly"})
-    assert err.value.message == "unknown model format 'calib-model/99'; expected 'calib-model/1'"
+    assert err.value.message == (
+        "unknown model format 'calib-model/99'; expected one of calib-model/1, calib-model/2"
+    )

@@ -279,13 +279,23 @@ class CombinedModel(CalibrationModel):
 
 
 def _fit_base(
-    data: NodeData, base: str, degree: int, basis: str, radial_terms: int, tangential: bool
+    data: NodeData,
+    base: str,
+    degree: int,
+    basis: str,
+    radial: tuple[int, bool, bool],
 ) -> tuple[tuple[BaseMap, Any], tuple[BaseMap, Any]]:
-    """Stage 1 in both directions: (map, conditioning) forward and inverse."""
+    """Stage 1 in both directions: (map, conditioning) forward and inverse; ``radial``
+    is a radial base's (terms, tangential, perspective)."""
     U, X, w, rows, cols = data.flat()
     if base == "radial":
-        f = fit_radial_map(U, X, w, radial_terms, tangential, what="combined forward radial")
-        i = fit_radial_map(X, U, w, radial_terms, tangential, what="combined inverse radial")
+        terms, tangential, perspective = radial
+        f = fit_radial_map(
+            U, X, w, terms, tangential, perspective=perspective, what="combined forward radial"
+        )
+        i = fit_radial_map(
+            X, U, w, terms, tangential, perspective=perspective, what="combined inverse radial"
+        )
         return (f.map, f.diagnostics), (i.map, i.diagnostics)
     fp = fit_poly(
         U, X, w, degree, basis, index_rows=rows, index_cols=cols, what="combined forward polynomial"
@@ -370,10 +380,12 @@ def fit_combined(
     interpolant: str = "bilinear",
     radial_terms: int = 3,
     tangential: bool = True,
+    perspective: bool = False,
 ) -> CombinedModel:
     """Stage 1: the base maps; stage 2: their residual maps."""
     U, X, *_ = data.flat()
-    (fwd, fcond), (inv, icond) = _fit_base(data, base, degree, basis, radial_terms, tangential)
+    radial = (radial_terms, tangential, perspective)
+    (fwd, fcond), (inv, icond) = _fit_base(data, base, degree, basis, radial)
     valid = data.valid
     shape = (*valid.shape, 2)
     images = fwd(U)  # the base images b_j = B(u_j) of the nodes

@@ -7,7 +7,13 @@ distortion centre, ``d = (p − c) / scale``, distorts it radially and tangentia
     g = d · (1 + k1 r² + k2 r⁴ + k3 r⁶ + k4 r⁸) + (2 p1 dx dy + p2 (r² + 2 dx²),
                                               p1 (r² + 2 dy²) + 2 p2 dx dy),
 
-and maps g to the output by an affine map. ``scale`` is the half-diagonal of the
+and maps g to the output by an affine map or, with ``perspective``, a homography
+(the plate tilted against the sensor: a camera images a plane by a projective map,
+which the affine part cannot follow),
+
+    output = (a0 + a1 gx + a2 gy, b0 + b1 gx + b2 gy) / (1 + h1 gx + h2 gy).
+
+``scale`` is the half-diagonal of the
 inputs' bounding box, one scale for both axes: radial symmetry needs the same unit
 along x and y, which is why this model does not use the per-axis window of the
 polynomials. A :class:`RadialModel` holds a forward map (device → plate) and a
@@ -71,6 +77,8 @@ class RadialMap:
         (p1, p2), or None for a purely radial map.
     affine
         (2, 3) ``[[a0, a1, a2], [b0, b1, b2]]``: output = a0 + a1 gx + a2 gy, etc.
+    projective
+        (h1, h2): the output is divided by 1 + h1 gx + h2 gy; None for an affine map.
     """
 
     center: tuple[float, float]
@@ -78,6 +86,7 @@ class RadialMap:
     radial: tuple[float, ...]
     tangential: tuple[float, float] | None
     affine: FloatArray
+    projective: tuple[float, float] | None = None
     _rp: FloatArray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -88,8 +97,9 @@ class RadialMap:
         affine = np.array(self.affine, dtype=np.float64).reshape(2, 3)
         k = [*self.radial, *([0.0] * (MAX_TERMS - len(self.radial)))]
         p = self.tangential or (0.0, 0.0)
+        h = self.projective or (0.0, 0.0)
         rp = np.array(
-            [self.center[0], self.center[1], 1.0 / self.scale, *k, *p, *affine.ravel(), 0.0]
+            [self.center[0], self.center[1], 1.0 / self.scale, *k, *p, *affine.ravel(), *h]
         )
         freeze(affine, rp)
         object.__setattr__(self, "affine", affine)
@@ -97,7 +107,13 @@ class RadialMap:
 
     @property
     def n_params(self) -> int:
-        return 2 + len(self.radial) + (2 if self.tangential is not None else 0) + 6
+        return (
+            2
+            + len(self.radial)
+            + (2 if self.tangential is not None else 0)
+            + 6
+            + (2 if self.projective is not None else 0)
+        )
 
     def __call__(self, pts: object) -> FloatArray:
         return kernel_calls.radial_eval(as_points(pts), self)
@@ -114,9 +130,10 @@ class RadialMap:
         dx = (u - rp[0]) * rp[2]
         dy = (v - rp[1]) * rp[2]
         gx, gy = _distort(float(dx), float(dy), rp)
+        den = 1.0 + rp[15] * gx + rp[16] * gy
         return (
-            float(rp[9] + rp[10] * gx + rp[11] * gy),
-            float(rp[12] + rp[13] * gx + rp[14] * gy),
+            float((rp[9] + rp[10] * gx + rp[11] * gy) / den),
+            float((rp[12] + rp[13] * gx + rp[14] * gy) / den),
         )
 
     def jacobian(self, pts: object) -> FloatArray:
@@ -126,11 +143,12 @@ class RadialMap:
         dx = (pts[:, 0] - rp[0]) * rp[2]
         dy = (pts[:, 1] - rp[1]) * rp[2]
         gxx, gxy, gyy = _distortion_jacobian(dx, dy, rp)
-        M = self.affine[:, 1:]
+        gx, gy = _distort(dx, dy, rp)
+        M = _output_jacobian(gx, gy, rp)
         jac = np.empty((pts.shape[0], 2, 2))
         for o in range(2):
-            jac[:, o, 0] = (M[o, 0] * gxx + M[o, 1] * gxy) * rp[2]
-            jac[:, o, 1] = (M[o, 0] * gxy + M[o, 1] * gyy) * rp[2]
+            jac[:, o, 0] = (M[o][0] * gxx + M[o][1] * gxy) * rp[2]
+            jac[:, o, 1] = (M[o][0] * gxy + M[o][1] * gyy) * rp[2]
         return jac
 
     def orientation(self) -> float:
@@ -170,17 +188,19 @@ class RadialMap:
             "radial": list(self.radial),
             "tangential": None if self.tangential is None else list(self.tangential),
             "affine": self.affine.tolist(),
+            **({} if self.projective is None else {"projective": list(self.projective)}),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RadialMap:
-        c, t = d["center"], d["tangential"]
+        c, t, h = d["center"], d["tangential"], d.get("projective")
         return cls(
             (float(c[0]), float(c[1])),
             float(d["scale"]),
             tuple(float(k) for k in d["radial"]),
             None if t is None else (float(t[0]), float(t[1])),
             np.array(d["affine"], dtype=np.float64),
+            None if h is None else (float(h[0]), float(h[1])),
         )
 
 
@@ -191,6 +211,26 @@ def _distort(dx: Any, dy: Any, rp: FloatArray) -> tuple[Any, Any]:
     gx = dx * f + 2.0 * rp[7] * dx * dy + rp[8] * (r2 + 2.0 * dx * dx)
     gy = dy * f + rp[7] * (r2 + 2.0 * dy * dy) + 2.0 * rp[8] * dx * dy
     return gx, gy
+
+
+def _output(gx: Any, gy: Any, rp: FloatArray) -> tuple[Any, Any, Any]:
+    """The output of distorted coordinates g, and the projective denominator."""
+    den = 1.0 + rp[15] * gx + rp[16] * gy
+    return (
+        (rp[9] + rp[10] * gx + rp[11] * gy) / den,
+        (rp[12] + rp[13] * gx + rp[14] * gy) / den,
+        den,
+    )
+
+
+def _output_jacobian(gx: Any, gy: Any, rp: FloatArray) -> list[list[Any]]:
+    """∂(output)/∂g, [[∂x/∂gx, ∂x/∂gy], [∂y/∂gx, ∂y/∂gy]]: the affine part's matrix,
+    or by the quotient rule (a_j − output · h_j) / (1 + h·g) with projective terms."""
+    x, y, den = _output(gx, gy, rp)
+    return [
+        [(rp[10] - x * rp[15]) / den, (rp[11] - x * rp[16]) / den],
+        [(rp[13] - y * rp[15]) / den, (rp[14] - y * rp[16]) / den],
+    ]
 
 
 def _distortion_jacobian(
@@ -238,9 +278,10 @@ class RadialFit:
 class _Problem:
     """The weighted least-squares problem in normalised units.
 
-    Unknowns θ = (cx, cy, k1 … kn, [p1, p2], a0, a1, a2, b0, b1, b2): the centre as
-    an offset from the data's middle in normalised input units, the affine map to
-    normalised outputs ``(y − out_center) / out_scale``.
+    Unknowns θ = (cx, cy, k1 … kn, [p1, p2], a0, a1, a2, b0, b1, b2, [h1, h2]): the
+    centre as an offset from the data's middle in normalised input units, the affine
+    map (or the homography's numerators) to normalised outputs
+    ``(y − out_center) / out_scale``, the projective terms.
     """
 
     def __init__(
@@ -250,6 +291,7 @@ class _Problem:
         weights: FloatArray,
         terms: int,
         tangential: bool,
+        perspective: bool = False,
     ) -> None:
         lo, hi = inputs.min(axis=0), inputs.max(axis=0)
         self.lo, self.hi = lo, hi
@@ -261,31 +303,34 @@ class _Problem:
         self.d0 = (inputs - self.c0) / self.scale
         self.y = (outputs - self.oc) / self.os
         self.sw = np.sqrt(weights / weights.mean())
-        self.terms, self.tangential = terms, tangential
-        self.n_params = 2 + terms + (2 if tangential else 0) + 6
+        self.terms, self.tangential, self.perspective = terms, tangential, perspective
+        #: where the affine part starts in θ
+        self.i_affine = 2 + terms + (2 if tangential else 0)
+        self.n_params = self.i_affine + 6 + (2 if perspective else 0)
 
-    def unpack(self, theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        n = self.terms
+    def unpack(
+        self, theta: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        n, i = self.terms, self.i_affine
         c = theta[:2]
         k = theta[2 : 2 + n]
         p = theta[2 + n : 4 + n] if self.tangential else np.zeros(2)
-        A = theta[-6:].reshape(2, 3)
-        return c, k, p, A
+        A = theta[i : i + 6].reshape(2, 3)
+        h = theta[i + 6 : i + 8] if self.perspective else np.zeros(2)
+        return c, k, p, A, h
 
     def rp(self, theta: FloatArray) -> FloatArray:
         """Kernel-layout parameters in normalised units (centre c, scale 1)."""
-        c, k, p, A = self.unpack(theta)
+        c, k, p, A, h = self.unpack(theta)
         kk = np.zeros(MAX_TERMS)
         kk[: k.size] = k
-        return np.array([c[0], c[1], 1.0, *kk, *p, *A.ravel(), 0.0])
+        return np.array([c[0], c[1], 1.0, *kk, *p, *A.ravel(), *h])
 
     def residuals(self, theta: FloatArray) -> FloatArray:
         rp = self.rp(theta)
         gx, gy = _distort(self.d0[:, 0] - rp[0], self.d0[:, 1] - rp[1], rp)
-        A = rp[9:15].reshape(2, 3)
-        rx = A[0, 0] + A[0, 1] * gx + A[0, 2] * gy - self.y[:, 0]
-        ry = A[1, 0] + A[1, 1] * gx + A[1, 2] * gy - self.y[:, 1]
-        return np.concatenate([rx * self.sw, ry * self.sw])
+        ox, oy, _ = _output(gx, gy, rp)
+        return np.concatenate([(ox - self.y[:, 0]) * self.sw, (oy - self.y[:, 1]) * self.sw])
 
     def jacobian(self, theta: FloatArray) -> FloatArray:
         J = self.jacobian_at(theta, self.d0)
@@ -298,10 +343,10 @@ class _Problem:
         dx, dy = d0[:, 0] - rp[0], d0[:, 1] - rp[1]
         gx, gy = _distort(dx, dy, rp)
         gxx, gxy, gyy = _distortion_jacobian(dx, dy, rp)
-        M = rp[9:15].reshape(2, 3)[:, 1:]
+        M = _output_jacobian(gx, gy, rp)
+        ox, oy, den = _output(gx, gy, rp)
         r2 = dx * dx + dy * dy
-        n = dx.size
-        one, zero = np.ones(n), np.zeros(n)
+        zero = np.zeros(dx.size)
         # ∂g/∂θ for the distortion unknowns: the centre moves d by −δc.
         dg = [(-gxx, -gxy), (-gxy, -gyy)]
         dg += [(dx * r2 ** (i + 1), dy * r2 ** (i + 1)) for i in range(self.terms)]
@@ -311,27 +356,47 @@ class _Problem:
             (dx * r2 ** (i + 1), dy * r2 ** (i + 1))
             for i in range(self.terms, self.terms + extra_terms)
         ]
-        cols_x = [M[0, 0] * a + M[0, 1] * b for a, b in dg] + [one, gx, gy, zero, zero, zero]
-        cols_y = [M[1, 0] * a + M[1, 1] * b for a, b in dg] + [zero, zero, zero, one, gx, gy]
-        cols_x += [M[0, 0] * a + M[0, 1] * b for a, b in more]
-        cols_y += [M[1, 0] * a + M[1, 1] * b for a, b in more]
+        # ∂output/∂(numerators): [1, gx, gy] / den; ∂output/∂h_j = −output · g_j / den.
+        lin = [1.0 / den, gx / den, gy / den]
+        cols_x = [M[0][0] * a + M[0][1] * b for a, b in dg] + [*lin, zero, zero, zero]
+        cols_y = [M[1][0] * a + M[1][1] * b for a, b in dg] + [zero, zero, zero, *lin]
+        if self.perspective:
+            cols_x += [-ox * gx / den, -ox * gy / den]
+            cols_y += [-oy * gx / den, -oy * gy / den]
+        cols_x += [M[0][0] * a + M[0][1] * b for a, b in more]
+        cols_y += [M[1][0] * a + M[1][1] * b for a, b in more]
         return np.concatenate([np.stack(cols_x, axis=1), np.stack(cols_y, axis=1)])
 
     def start(self) -> FloatArray:
-        """The linear start: the affine map, then distortion terms and an affine
-        correction by one linear solve, with the centre at the middle of the data."""
+        """The linear start: the affine map, then distortion terms, an affine correction
+        and the projective terms by one linear solve (linearised around k = p = h = 0),
+        with the centre at the middle of the data."""
         d, y, sw = self.d0, self.y, self.sw
         base = np.stack([np.ones(d.shape[0]), d[:, 0], d[:, 1]], axis=1)
         A = np.stack(
             [np.linalg.lstsq(base * sw[:, None], y[:, o] * sw, rcond=None)[0] for o in range(2)]
         )
         theta = np.zeros(self.n_params)
-        theta[-6:] = A.ravel()
-        # Linearised in (k, p, δA) around k = p = 0, centre fixed.
+        theta[self.i_affine : self.i_affine + 6] = A.ravel()
         J = self.jacobian(theta)[:, 2:]
         step = np.linalg.lstsq(J, -self.residuals(theta), rcond=None)[0]
         theta[2:] += step
         return theta
+
+    def to_physical(self) -> FloatArray:
+        """The linear map T from θ to the physical parameters of the table (centre in
+        input units, k and p as they are, the affine part in output units: os · A plus
+        out_center · [1, h1, h2] per row, h as it is), for their covariance T C Tᵀ."""
+        T = np.eye(self.n_params)
+        T[0, 0] = T[1, 1] = self.scale
+        i = self.i_affine
+        for o in range(2):
+            for j in range(3):
+                T[i + 3 * o + j, i + 3 * o + j] = self.os
+            if self.perspective:
+                T[i + 3 * o + 1, i + 6] = self.oc[o]
+                T[i + 3 * o + 2, i + 7] = self.oc[o]
+        return T
 
 
 _memo: OrderedDict[bytes, RadialFit | EstimationError] = OrderedDict()
@@ -346,6 +411,7 @@ def fit_radial_map(
     terms: int,
     tangential: bool,
     *,
+    perspective: bool = False,
     what: str = "radial",
 ) -> RadialFit:
     """Weighted least-squares Brown–Conrady fit of ``outputs ≈ R(inputs)``.
@@ -356,13 +422,13 @@ def fit_radial_map(
     h = hashlib.blake2b(digest_size=16)
     for arr in (inputs, outputs, weights):
         h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
-    h.update(f"{terms}|{tangential}|{what}".encode())
+    h.update(f"{terms}|{tangential}|{perspective}|{what}".encode())
     key = h.digest()
     with _memo_lock:
         hit = _memo.get(key)
     if hit is None:
         try:
-            hit = _fit_radial_map(inputs, outputs, weights, terms, tangential, what)
+            hit = _fit_radial_map(inputs, outputs, weights, terms, tangential, perspective, what)
         except EstimationError as exc:
             hit = exc
         with _memo_lock:
@@ -380,6 +446,7 @@ def _fit_radial_map(
     weights: FloatArray,
     terms: int,
     tangential: bool,
+    perspective: bool,
     what: str,
 ) -> RadialFit:
     """:func:`fit_radial_map` without the memo.
@@ -395,12 +462,13 @@ def _fit_radial_map(
             f"radial_terms must be between {MIN_TERMS} and {MAX_TERMS}, got {terms}",
             "radial_terms",
         )
-    prob = _Problem(inputs, outputs, weights, terms, tangential)
+    prob = _Problem(inputs, outputs, weights, terms, tangential, perspective)
     n, n_params = inputs.shape[0], prob.n_params
     if n < n_params:
         raise EstimationError(
             f"{what}: fewer usable nodes ({n}) than parameters ({n_params}) of a radial "
-            f"model with {terms} radial terms{' and tangential terms' if tangential else ''}",
+            f"model with {terms} radial terms{' and tangential terms' if tangential else ''}"
+            f"{' and perspective' if perspective else ''}",
             "radial_terms",
         )
     if not prob.scale > 0:
@@ -434,7 +502,7 @@ def _fit_radial_map(
             "parameters of the radial model",
             "radial_terms",
         )
-    c, k, p, A = prob.unpack(theta)
+    c, k, p, A, h = prob.unpack(theta)
     center = prob.c0 + prob.scale * c
     if np.any(center < prob.lo) or np.any(center > prob.hi):
         raise EstimationError(
@@ -444,24 +512,27 @@ def _fit_radial_map(
             "radial enough to place a centre; use poly or combined",
             "method",
         )
-    # Back to physical units: output = oc + os · (A [1, g]); the map's d uses the
-    # fitted centre, which the normalised problem already does (d = d0 − c).
+    # Back to physical units: output = oc + os · (A [1, g]) / (1 + h·g), i.e. the
+    # numerators os · A + oc · [1, h]; the map's d uses the fitted centre, which the
+    # normalised problem already does (d = d0 − c).
     affine = A * prob.os
-    affine[:, 0] += prob.oc
+    affine += prob.oc[:, None] * np.array([1.0, h[0], h[1]])[None, :]
     rmap = RadialMap(
         (float(center[0]), float(center[1])),
         prob.scale,
         tuple(float(v) for v in k),
         (float(p[0]), float(p[1])) if tangential else None,
         affine,
+        (float(h[0]), float(h[1])) if perspective else None,
     )
     dof = 2 * n - n_params
     sigma2 = float(np.sum(sol.fun**2)) / dof if dof > 0 else math.nan
-    cov = sigma2 * np.linalg.pinv(J.T @ J)
+    T = prob.to_physical()
+    cov = sigma2 * T @ np.linalg.pinv(J.T @ J) @ T.T
     se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     return RadialFit(
         rmap,
-        _parameter_table(rmap, se, prob, terms, tangential),
+        _parameter_table(rmap, se),
         {
             "rank": rank,
             "n_params": n_params,
@@ -479,24 +550,21 @@ def _fit_radial_map(
     )
 
 
-def _parameter_table(
-    rmap: RadialMap, se: FloatArray, prob: _Problem, terms: int, tangential: bool
-) -> dict[str, Any]:
-    """Every parameter with its standard error, in physical units."""
-    names = ["center_x", "center_y", *[f"k{i + 1}" for i in range(terms)]]
+def _parameter_table(rmap: RadialMap, se: FloatArray) -> dict[str, Any]:
+    """Every parameter with its standard error (``se`` in θ's order), physical units."""
+    names = ["center_x", "center_y", *[f"k{i + 1}" for i in range(len(rmap.radial))]]
     values: list[float] = [*rmap.center, *rmap.radial]
-    factors = [prob.scale, prob.scale, *([1.0] * terms)]
-    if tangential:
-        assert rmap.tangential is not None
+    if rmap.tangential is not None:
         names += ["p1", "p2"]
         values += list(rmap.tangential)
-        factors += [1.0, 1.0]
     names += ["a0", "a1", "a2", "b0", "b1", "b2"]
     values += rmap.affine.ravel().tolist()
-    factors += [prob.os] * 6
+    if rmap.projective is not None:
+        names += ["h1", "h2"]
+        values += list(rmap.projective)
     return {
-        name: {"value": float(v), "stderr": float(s * f)}
-        for name, v, s, f in zip(names, values, se, factors, strict=True)
+        name: {"value": float(v), "stderr": float(s)}
+        for name, v, s in zip(names, values, se, strict=True)
     }
 
 
@@ -570,12 +638,16 @@ class RadialModel(CalibrationModel):
 
 
 def fit_radial(
-    data: NodeData, terms: int = 3, tangential: bool = True, inverse_mode: str = "fit"
+    data: NodeData,
+    terms: int = 3,
+    tangential: bool = True,
+    inverse_mode: str = "fit",
+    perspective: bool = False,
 ) -> RadialModel:
     """Fit forward (measured → ideal) and inverse (ideal → measured) lens maps."""
     U, X, w, _, _ = data.flat()
-    fwd = fit_radial_map(U, X, w, terms, tangential, what="radial forward")
-    inv = fit_radial_map(X, U, w, terms, tangential, what="radial inverse")
+    fwd = fit_radial_map(U, X, w, terms, tangential, perspective=perspective, what="radial forward")
+    inv = fit_radial_map(X, U, w, terms, tangential, perspective=perspective, what="radial inverse")
     margin = outline_margin(data.lattice, data.valid, X, fwd.map(U))
     report = {
         "forward": {"parameters": fwd.parameters, "diagnostics": fwd.diagnostics},

@@ -21,6 +21,8 @@ from ._base import EVALUATORS, Evaluation, Evaluator, register
 from ._common import ModelFormatError, Solver
 
 FORMAT = "calib-model/1"
+#: /1 plus a radial map's ``projective`` terms (written only for perspective fits).
+FORMATS = (FORMAT, "calib-model/2")
 POLICIES = ("flag", "nan", "error")
 MAX_ERROR_INDICES = 10
 
@@ -61,8 +63,10 @@ class Model:
     ) -> None:
         d = dict(document)
         fmt = d.get("format", FORMAT)
-        if fmt != FORMAT:
-            raise ModelFormatError(f"unknown model format {fmt!r}; expected {FORMAT!r}")
+        if fmt not in FORMATS:
+            raise ModelFormatError(
+                f"unknown model format {fmt!r}; expected one of {', '.join(FORMATS)}"
+            )
         method = d.get("method")
         if method not in EVALUATORS:
             known = ", ".join(sorted(EVALUATORS))

@@ -396,7 +396,8 @@ class RadialMap:
     d = (p − centre) · (1 / scale), r² = dx² + dy²,
     g = d (1 + k1 r² + k2 r⁴ + k3 r⁶ + k4 r⁸) + (2 p1 dx dy + p2 (r² + 2 dx²),
                                               p1 (r² + 2 dy²) + 2 p2 dx dy),
-    output = affine[:, 0] + affine[:, 1] gx + affine[:, 2] gy.
+    output = (affine[:, 0] + affine[:, 1] gx + affine[:, 2] gy) / w,
+    w = 1 + h1 gx + h2 gy (``projective`` [h1, h2]; w = 1 when it is absent or null).
     """
 
     center: tuple[float, float]
@@ -405,6 +406,7 @@ class RadialMap:
     k: tuple[float, float, float, float]  # unused terms are 0
     p: tuple[float, float]
     affine: FloatArray  # (2, 3)
+    h: tuple[float, float] = (0.0, 0.0)
 
     @classmethod
     def from_dict(cls, d: Any, where: str) -> RadialMap:
@@ -422,6 +424,10 @@ class RadialMap:
             p = (float(pt[0]), float(pt[1]))
         k = [*radial.tolist(), 0.0, 0.0, 0.0][:4]
         affine = _floats(field(d, "affine", where), (2, 3), f"{where}.affine")
+        h = (0.0, 0.0)
+        if d.get("projective") is not None:  # optional: written by perspective fits only
+            ph = _floats(d["projective"], (2,), f"{where}.projective")
+            h = (float(ph[0]), float(ph[1]))
         return cls(
             (float(center[0]), float(center[1])),
             1.0 / scale,
@@ -429,6 +435,7 @@ class RadialMap:
             (float(k[0]), float(k[1]), float(k[2]), float(k[3])),
             p,
             affine,
+            h,
         )
 
     def _distort(
@@ -446,9 +453,14 @@ class RadialMap:
 
     def __call__(self, pts: FloatArray) -> FloatArray:
         _, _, _, gx, gy = self._distort(pts[:, 0], pts[:, 1])
-        a = self.affine
+        a, (h1, h2) = self.affine, self.h
+        w = 1.0 + h1 * gx + h2 * gy
         return np.stack(
-            [a[0, 0] + a[0, 1] * gx + a[0, 2] * gy, a[1, 0] + a[1, 1] * gx + a[1, 2] * gy], axis=1
+            [
+                (a[0, 0] + a[0, 1] * gx + a[0, 2] * gy) / w,
+                (a[1, 0] + a[1, 1] * gx + a[1, 2] * gy) / w,
+            ],
+            axis=1,
         )
 
     def value_and_jacobian(
@@ -463,13 +475,17 @@ class RadialMap:
         gxx = f + 2.0 * dx * dx * fp + 2.0 * p1 * dy + 6.0 * p2 * dx
         gxy = 2.0 * dx * dy * fp + 2.0 * p1 * dx + 2.0 * p2 * dy
         gyy = f + 2.0 * dy * dy * fp + 6.0 * p1 * dy + 2.0 * p2 * dx
-        a, s = self.affine, self.inv_scale
-        x = a[0, 0] + a[0, 1] * gx + a[0, 2] * gy
-        y = a[1, 0] + a[1, 1] * gx + a[1, 2] * gy
-        j00 = (a[0, 1] * gxx + a[0, 2] * gxy) * s
-        j01 = (a[0, 1] * gxy + a[0, 2] * gyy) * s
-        j10 = (a[1, 1] * gxx + a[1, 2] * gxy) * s
-        j11 = (a[1, 1] * gxy + a[1, 2] * gyy) * s
+        a, s, (h1, h2) = self.affine, self.inv_scale, self.h
+        w = 1.0 + h1 * gx + h2 * gy
+        x = (a[0, 0] + a[0, 1] * gx + a[0, 2] * gy) / w
+        y = (a[1, 0] + a[1, 1] * gx + a[1, 2] * gy) / w
+        # ∂(x, y)/∂g by the quotient rule, times ∂g/∂d over the scale
+        m00, m01 = (a[0, 1] - x * h1) / w, (a[0, 2] - x * h2) / w
+        m10, m11 = (a[1, 1] - y * h1) / w, (a[1, 2] - y * h2) / w
+        j00 = (m00 * gxx + m01 * gxy) * s
+        j01 = (m00 * gxy + m01 * gyy) * s
+        j10 = (m10 * gxx + m11 * gxy) * s
+        j11 = (m10 * gxy + m11 * gyy) * s
         return x, y, j00, j01, j10, j11
 
     @property
