@@ -5,6 +5,7 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from numpy.testing import assert_allclose
 
 from app.numerics.fit import fit
 from app.numerics.params import FitParams
@@ -292,3 +293,39 @@ def test_a_thin_plate_residual_map_over_http(
     )
     assert r.status_code == 422, r.text
     assert r.json()["detail"] == refusal
+
+
+def test_a_perspective_lens_model_over_http(client: TestClient, keys: Keys) -> None:
+    """A camera seeing a tilted plate, fitted with ``perspective``: the stored
+    calibration is the core's, the report lists h1 and h2 with their standard errors,
+    the export is calib-model/2 and the Python client evaluates it as the service does."""
+    from calib_client.models import load_model as client_load_model
+
+    from app.numerics.plate import Measurement
+    from app.numerics.simulate import camera_plate
+    from tests.numerics.test_perspective import tilt
+    from tests.numerics.test_radial import brown
+
+    plate = camera_plate(9, 13)
+    ideal = plate.ideal_nodes().reshape(-1, 2)
+    noise = np.random.default_rng(7).normal(0.0, 0.2, (2, *ideal.shape))
+    measurement = Measurement(plate, (brown(tilt(ideal, 2.0)) + noise).reshape(2, 9, 13, 2))
+    device = make_device(client, {"preset": "camera", "perspective": True}, unit="px")
+    cal = upload(client, device, measurement)["calibration"]
+    expected = fit(measurement, FitParams.resolve("camera", {"perspective": True}))
+    assert cal["params"]["perspective"] is True and cal["method"] == "radial"
+    assert cal["summary"] == expected.summary
+    report = client.get(f"/v1/devices/{device}/calibrations/1", headers=keys.reader).json()
+    params = report["report"]["radial"]["forward"]["parameters"]
+    assert list(params)[-2:] == ["h1", "h2"]
+    assert params == expected.report["radial"]["forward"]["parameters"]
+    r = client.get(f"/v1/devices/{device}/calibrations/1/model", headers=keys.reader)
+    assert r.json()["format"] == r.json()["model"]["format"] == "calib-model/2"
+    offline = client_load_model(r.json())
+    uv = brown(tilt(np.random.default_rng(8).uniform([-17, -11], [17, 11], (500, 2)), 2.0))
+    served = client.post(
+        f"/v1/devices/{device}/transform/forward",
+        json={"points": uv.tolist()},
+        headers=keys.reader,
+    ).json()["points"]
+    assert_allclose(offline.forward(uv).points, served, rtol=0, atol=1e-9)
