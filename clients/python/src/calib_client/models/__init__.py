@@ -1,4 +1,4 @@
-"""Offline evaluation of exported models (``calib-model/1``, see docs/model-format.md).
+"""Offline evaluation of exported models (``calib-model/1`` and ``/2``, see docs/model-format.md).
 
 :func:`load_model` builds a :class:`Model` from the document that
 ``GET /v1/devices/{id}/calibrations/{version}/model`` returns (or from its inner
@@ -132,7 +132,7 @@ def load_model(document: Mapping[str, Any]) -> Model:
     Raises
     ------
     ModelFormatError
-        Not ``calib-model/1``, an unknown method, or a malformed field (named).
+        Not ``calib-model/1`` or ``/2``, an unknown method, or a malformed field (named).
     """
     if not isinstance(document, Mapping):
         raise ModelFormatError(f"a model document is a JSON object, got {type(document).__name__}")

@@ -1,6 +1,6 @@
 """Building blocks of the offline evaluators: polynomials, lattices, tables, Newton.
 
-Everything here follows ``docs/model-format.md`` (the ``calib-model/1`` format) and
+Everything here follows ``docs/model-format.md`` (the ``calib-model/1`` and ``/2`` formats) and
 reproduces the service's arithmetic step by step, in plain numpy, so that offline
 results equal the service's to rounding (far inside 1e-9 device units).
 
@@ -35,7 +35,7 @@ BASES = ("monomial", "chebyshev", "legendre", "orthogonal")
 
 
 class ModelFormatError(ValueError):
-    """A model document that is not valid ``calib-model/1``."""
+    """A model document that is not valid ``calib-model/1`` or ``/2``."""
 
 
 def n_terms(degree: int) -> int:
