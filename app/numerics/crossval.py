@@ -38,7 +38,7 @@ from .models import CalibrationModel, thinplate
 from .models.base import BoolArray
 from .models.combined import CombinedModel
 from .models.grid import GridModel
-from .models.radial import fit_radial_map
+from .models.radial import fit_lens_of
 from .params import FitParams
 from .plate import Measurement
 from .poly import weighted_basis
@@ -330,15 +330,7 @@ def _radial(data: NodeData, params: FitParams) -> ClosedForm:
 
     def held(inputs: FloatArray, outputs: FloatArray, what: str) -> FloatArray:
         # the same fit as fit_model's (memoised)
-        fit = fit_radial_map(
-            inputs,
-            outputs,
-            w,
-            params.radial_terms,
-            params.tangential,
-            perspective=params.perspective,
-            what=what,
-        )
+        fit = fit_lens_of(params, inputs, outputs, w, what)
         r = held_out_residuals(_orthonormal(fit.jacobian), fit.weighted_residuals[:, None], folds)
         r = r[:, 0] / fit.sqrt_weights
         return np.stack([r[:n], r[n:]], axis=1) * fit.output_scale

@@ -18,7 +18,7 @@ import numpy as np
 from .bases import vander2d
 from .errors import CalibrationError
 from .lattice import NodeData
-from .models.radial import fit_radial_map
+from .models.radial import fit_lens_of
 from .params import FitParams
 from .poly import FloatArray, Window
 
@@ -65,9 +65,7 @@ def _radial(
 ) -> tuple[FloatArray, FloatArray]:
     # the calibration's own inverse fit (memoised under its name)
     what = "radial inverse" if params.method == "radial" else "combined inverse radial"
-    fit = fit_radial_map(
-        X, U, w, params.radial_terms, params.tangential, perspective=params.perspective, what=what
-    )
+    fit = fit_lens_of(params, X, U, w, what)
     q, r = np.linalg.qr(fit.jacobian)
     h = np.sum(np.linalg.solve(r.T, fit.design_at(gaps).T) ** 2, axis=0)
     m, n = gaps.shape[0], X.shape[0]

@@ -21,7 +21,7 @@ from .lattice import Lattice, NodeData
 from .models import CalibrationModel
 from .models.combined import CombinedModel
 from .models.grid import GridModel
-from .models.radial import fit_radial_map
+from .models.radial import fit_lens_of
 from .models.residual import (
     PatchTable,
     ResidualTable,
@@ -176,15 +176,7 @@ def _nested_radial(
     1.39 on one; 2.6 on the other, where that energy is within its noise)."""
     n = inputs.shape[0]
     try:
-        fit = fit_radial_map(
-            inputs,
-            outputs,
-            w,
-            params.radial_terms,
-            params.tangential,
-            perspective=params.perspective,
-            what=what,
-        )
+        fit = fit_lens_of(params, inputs, outputs, w, what)
     except CalibrationError:
         return None
     k = NESTED_RADIAL_TERMS

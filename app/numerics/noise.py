@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .lattice import NodeData
-from .models.radial import fit_radial_map
+from .models.radial import fit_lens_of
 from .models.residual import SPECTRAL_SHARE, grid_smoother, harmonic_fill
 from .params import FitParams
 from .plate import Measurement
@@ -190,9 +190,7 @@ def radial_leverage(
 ) -> FloatArray:
     """(n, 2) each node's leverage under the lens model of ``p`` (its Jacobian's hat
     matrix at the solution), per output coordinate."""
-    fit = fit_radial_map(
-        inputs, outputs, w, p.radial_terms, p.tangential, perspective=p.perspective, what=what
-    )
+    fit = fit_lens_of(p, inputs, outputs, w, what)
     q, _ = np.linalg.qr(fit.jacobian)
     h: FloatArray = np.sum(q**2, axis=1)
     n = inputs.shape[0]

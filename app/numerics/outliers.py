@@ -43,7 +43,7 @@ from .crossval import (
 )
 from .errors import CalibrationError
 from .lattice import NodeData
-from .models.radial import fit_radial_map
+from .models.radial import fit_lens_of
 from .models.residual import grid_smoother
 from .noise import lattice_smoothed, poly_leverage, radial_leverage
 from .params import FitParams
@@ -382,15 +382,7 @@ def _leave_out(data: NodeData, params: FitParams) -> _LeaveOut:
     fit), with the cross-validation's basis."""
     U, X, w, rows, cols = data.flat()
     if params.method == "radial":
-        fit = fit_radial_map(
-            U,
-            X,
-            w,
-            params.radial_terms,
-            params.tangential,
-            perspective=params.perspective,
-            what="radial forward",
-        )
+        fit = fit_lens_of(params, U, X, w, "radial forward")
         q, _ = np.linalg.qr(fit.jacobian)
         e = fit.weighted_residuals[:, None]
         return _LeaveOut(q, e, fit.sqrt_weights, fit.output_scale, U.shape[0])

@@ -34,7 +34,7 @@ import math
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import scipy.linalg
@@ -144,7 +144,7 @@ class RadialMap:
         dy = (pts[:, 1] - rp[1]) * rp[2]
         gxx, gxy, gyy = _distortion_jacobian(dx, dy, rp)
         gx, gy = _distort(dx, dy, rp)
-        M = _output_jacobian(gx, gy, rp)
+        M = _output_jacobian(*_output(gx, gy, rp), rp)
         jac = np.empty((pts.shape[0], 2, 2))
         for o in range(2):
             jac[:, o, 0] = (M[o][0] * gxx + M[o][1] * gxy) * rp[2]
@@ -223,10 +223,9 @@ def _output(gx: Any, gy: Any, rp: FloatArray) -> tuple[Any, Any, Any]:
     )
 
 
-def _output_jacobian(gx: Any, gy: Any, rp: FloatArray) -> list[list[Any]]:
-    """∂(output)/∂g, [[∂x/∂gx, ∂x/∂gy], [∂y/∂gx, ∂y/∂gy]]: the affine part's matrix,
-    or by the quotient rule (a_j − output · h_j) / (1 + h·g) with projective terms."""
-    x, y, den = _output(gx, gy, rp)
+def _output_jacobian(x: Any, y: Any, den: Any, rp: FloatArray) -> list[list[Any]]:
+    """∂(output)/∂g at the output (x, y) and denominator of :func:`_output`: the affine
+    part's matrix, or by the quotient rule (a_j − output · h_j) / (1 + h·g)."""
     return [
         [(rp[10] - x * rp[15]) / den, (rp[11] - x * rp[16]) / den],
         [(rp[13] - y * rp[15]) / den, (rp[14] - y * rp[16]) / den],
@@ -343,8 +342,8 @@ class _Problem:
         dx, dy = d0[:, 0] - rp[0], d0[:, 1] - rp[1]
         gx, gy = _distort(dx, dy, rp)
         gxx, gxy, gyy = _distortion_jacobian(dx, dy, rp)
-        M = _output_jacobian(gx, gy, rp)
         ox, oy, den = _output(gx, gy, rp)
+        M = _output_jacobian(ox, oy, den, rp)
         r2 = dx * dx + dy * dy
         zero = np.zeros(dx.size)
         # ∂g/∂θ for the distortion unknowns: the centre moves d by −δc.
@@ -397,6 +396,32 @@ class _Problem:
                 T[i + 3 * o + 1, i + 6] = self.oc[o]
                 T[i + 3 * o + 2, i + 7] = self.oc[o]
         return T
+
+
+class LensForm(Protocol):
+    """The lens model's shape as fit parameters carry it (``FitParams``)."""
+
+    @property
+    def radial_terms(self) -> int: ...
+    @property
+    def tangential(self) -> bool: ...
+    @property
+    def perspective(self) -> bool: ...
+
+
+def fit_lens_of(
+    params: LensForm, inputs: FloatArray, outputs: FloatArray, weights: FloatArray, what: str
+) -> RadialFit:
+    """:func:`fit_radial_map` with the lens model ``params`` names (memoised likewise)."""
+    return fit_radial_map(
+        inputs,
+        outputs,
+        weights,
+        params.radial_terms,
+        params.tangential,
+        perspective=params.perspective,
+        what=what,
+    )
 
 
 _memo: OrderedDict[bytes, RadialFit | EstimationError] = OrderedDict()
